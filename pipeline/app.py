@@ -18,7 +18,7 @@ from pipeline.statcache import StatCache
 
 # Bump whenever engine code changes how keys are computed or what an artifact contains
 # (tests/test_engine_format.py pins the source that does so).
-ENGINE_FORMAT = 2
+ENGINE_FORMAT = 3
 
 
 def instance_name(stage: str, variant: str = "") -> str:
@@ -38,10 +38,11 @@ class Instance:
     stage: str
     variant: str                                 # "" = the base manifest
     inputs: tuple[tuple[str, str], ...]          # (label, instance name)
+    after: tuple[str, ...] = ()                  # order-only: instances run first, never read
 
     @property
     def deps(self) -> tuple[str, ...]:
-        return tuple(i for _, i in self.inputs)
+        return tuple(i for _, i in self.inputs) + self.after
 
 
 @dataclass
@@ -63,6 +64,7 @@ class App:
     canonicalize: Callable[[str, Any], Any] | None = None  # (dotted key, value) -> value hashed and passed
     manifest_exclude: tuple[str, ...] = ()  # fnmatch patterns of TOML stems in manifests_dir that are not manifests
     dynamic_imports: dict[str, tuple[str, ...]] = field(default_factory=dict)  # module -> modules it may load
+    instance_groups: tuple[str, ...] = ("variants",)   # manifest tables [<group>.NAME] run as instances
 
     def __post_init__(self):
         self.root = Path(self.root)
@@ -140,7 +142,8 @@ class App:
     def load_manifest(self, name_or_path: str):
         from pipeline.manifest import load_manifest
 
-        return load_manifest(name_or_path, self.manifests_dir, self.schema, exclude=self.manifest_exclude)
+        return load_manifest(name_or_path, self.manifests_dir, self.schema, exclude=self.manifest_exclude,
+                             groups=self.instance_groups)
 
     def stage(self, name: str) -> Stage:
         if name not in self.by_name:
@@ -168,11 +171,13 @@ class App:
         return [n for n in self.order if n in out]
 
     # ---- instances (variants) ----------------------------------------------------------------
-    def instances(self, variants: tuple[str, ...] = ()) -> list[Instance]:
-        """Every instance for a manifest with these variants, in a topological order: the base
-        instances in stage order, then each variant's, then the gathering stages (which have one
-        instance each; an instance depending on a gathering stage uses that one)."""
-        variants = tuple(variants)
+    def instances(self, variants=()) -> list[Instance]:
+        """Every instance for a manifest with these variants ({name: group}, or names of the group
+        "variants"), in a topological order: the base instances in stage order, then each variant's,
+        then the gathering stages (which have one instance each, gathering the base and the variants
+        of the groups they gather; an instance depending on a gathering stage uses that one)."""
+        groups = dict(variants) if isinstance(variants, dict) else {v: "variants" for v in variants}
+        variants = tuple(groups)
         nodes: dict[str, Instance] = {}
         rank: dict[str, tuple[int, int]] = {}
         index = {n: i for i, n in enumerate(self.order)}
@@ -182,10 +187,12 @@ class App:
                 if s.gathers and v:
                     continue
                 ins = [(d, instance_name(d, "" if self.by_name[d].gathers else v)) for d in s.deps]
+                gathered = ("",) + tuple(w for w in variants if s.gathers_group(groups[w]))
                 for d in s.deps_all_variants:
                     ds = self.by_name[d]
-                    ins += [(d, d)] if ds.gathers else [(instance_name(d, w),) * 2 for w in ("",) + variants]
-                inst = Instance(instance_name(n, v), n, v, tuple(ins))
+                    ins += [(d, d)] if ds.gathers else [(instance_name(d, w),) * 2 for w in gathered]
+                after = tuple(instance_name(d, "" if self.by_name[d].gathers else v) for d in s.after)
+                inst = Instance(instance_name(n, v), n, v, tuple(ins), after)
                 nodes[inst.name] = inst
                 rank[inst.name] = (len(variants) + 1 if s.gathers else g, index[n])
         # Kahn's algorithm, always taking the ready instance of the smallest (group, stage index)

@@ -75,7 +75,8 @@ class Engine:
         self.lock_wait = lock_wait
         self._resolved: dict[str, Resolved] = {}
         self._data_paths: dict[str, dict[str, str]] = {}
-        self.instances: dict[str, Instance] = {i.name: i for i in app.instances(tuple(manifest.variants))}
+        self.instances: dict[str, Instance] = {i.name: i for i in app.instances(
+            {v: var.group for v, var in manifest.variants.items()})}
         self.order: list[str] = list(self.instances)
 
     # ---- instances -------------------------------------------------------------------------
@@ -89,12 +90,13 @@ class Engine:
         if self.app.stage(stage).gathers:
             raise PipelineError(f"stage '{stage}' gathers every variant (deps_all_variants), so it has one "
                                 f"instance, '{stage}', not '{name}'")
+        tables = " or ".join(f"[{g}.*]" for g in self.app.instance_groups)
         if not self.manifest.variants:
-            raise PipelineError(f"unknown stage instance '{name}': manifest '{mname}' declares no [variants.*]")
+            raise PipelineError(f"unknown stage instance '{name}': manifest '{mname}' declares no {tables}")
         hint = difflib.get_close_matches(name, self.order, n=1)
         tip = f" (did you mean '{hint[0]}'?)" if hint else ""
-        raise PipelineError(f"unknown stage instance '{name}'{tip}; variants of manifest '{mname}': "
-                            f"{', '.join(self.manifest.variants)}")
+        raise PipelineError(f"unknown stage instance '{name}'{tip}; instances of manifest '{mname}' "
+                            f"({tables}): {', '.join(self.manifest.variants)}")
 
     def latest_name(self, name: str) -> str:
         """The name of an instance's latest-<...>.json pointer: the manifest's, or <manifest>@<variant>."""
@@ -102,10 +104,10 @@ class Engine:
         return f"{self.manifest.name}@{v}" if v else self.manifest.name
 
     def reports_dir(self, name: str) -> Path:
-        """reports/<manifest>/ for the base manifest, reports/<manifest>/variants/<variant>/ otherwise."""
+        """reports/<manifest>/ for the base manifest, reports/<manifest>/<group>/<variant>/ otherwise."""
         v = self.instance(name).variant
         base = self.app.reports_dir / self.manifest.name
-        return base / "variants" / v if v else base
+        return base / self.manifest.variants[v].group / v if v else base
 
     def _downstream(self, names: set[str]) -> set[str]:
         out = set(names)
@@ -133,11 +135,12 @@ class Engine:
         where = str(self.manifest.path) + (f": variant '{inst.variant}'" if inst.variant else "")
         return canonical_values(self.manifest.data_for(inst.variant), stage.keys, self.app.canonicalize, where, name)
 
-    def variant_overrides(self) -> dict[str, dict]:
-        """{variant: {dotted key: canonical value}}: what a gathering stage may read about the variants."""
+    def variant_overrides(self, stage=None) -> dict[str, dict]:
+        """{variant: {dotted key: canonical value}}: what a gathering stage may read about the variants
+        it gathers (every variant when `stage` is None)."""
         hook = self.app.canonicalize
         return {v: {k: json.loads(canonical_json(hook(k, x) if hook else x)) for k, x in var.overrides.items()}
-                for v, var in self.manifest.variants.items()}
+                for v, var in self.manifest.variants.items() if stage is None or stage.gathers_group(var.group)}
 
     def data_hashes(self, name: str, params: dict) -> dict[str, str]:
         """{label: content hash}: DataPath fields in the declared params, then Stage.data_paths."""
@@ -225,7 +228,7 @@ class Engine:
         if stage.reads_manifest_name:
             parts["manifest_name"] = self.manifest.name
         if stage.gathers:
-            parts["variants"] = self.variant_overrides()
+            parts["variants"] = self.variant_overrides(stage)
         return parts
 
     def resolve(self, name: str) -> Resolved:
@@ -233,6 +236,8 @@ class Engine:
             return self._resolved[name]
         inst = self.instance(name)
         inputs = {}
+        for d in inst.after:     # order-only: resolved (so status can name it), never part of the key
+            self.resolve(d)
         for label, d in inst.inputs:
             r = self.resolve(d)
             if r.record is None:

@@ -8,12 +8,17 @@ to the file): the parent is loaded first (it may extend another; cycles are reje
 tables are merged into it key by key (arrays and scalars replace), and the merged result is
 validated, so a derived manifest states only what differs.
 
-Variants (paper App. "Ablation studies": one experiment, several settings compared on the same
-initial states): `[variants.NAME]` tables hold overrides (nested tables or dotted keys, e.g.
+Instances (paper App. "Ablation studies": one experiment, several settings compared on the same
+initial states; several benchmarks in one experiment): `[variants.NAME]` tables (and the tables of any
+other instance group the app declares, e.g. `[benchmarks.NAME]`) hold overrides (nested tables or dotted keys, e.g.
 `[variants.no_state_mlp] train = { model = { state_mlp = false } }` or `"train.epochs" = 30`).
 Each is merged into the (extends-merged) manifest like a child manifest and the result is validated
 by the schema on its own, so an error names the manifest, the variant and the key. The engine runs
-every variant as instances `stage:NAME` of the stages (pipeline/app.py `App.instances`).
+every variant as instances `stage:NAME` of the stages (pipeline/app.py `App.instances`); names are
+unique across groups.
+
+Merging (extends and overrides alike): tables merge key by key, arrays and scalars replace, and an
+empty table (`exec_horizon = {}`) clears the inherited one.
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ VARIANT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")   # no ':' (instance 
 @dataclass(frozen=True)
 class Variant:
     name: str
+    group: str         # the manifest table it came from ("variants", "benchmarks", ...)
     overrides: dict    # {dotted key: value}: the leaves the variant sets, as written
     model: object      # the validated pydantic model of manifest + overrides
     data: dict         # validated, defaults filled, JSON-ready
@@ -84,37 +90,42 @@ def resolve_path(name_or_path: str, manifests_dir: Path, exclude: tuple[str, ...
     raise PipelineError(f"{candidate}: no manifest named '{name_or_path}'{tip}; known: {', '.join(known) or 'none'}")
 
 
-def load_manifest(name_or_path: str, manifests_dir: Path, schema, exclude: tuple[str, ...] = ()) -> Manifest:
+def load_manifest(name_or_path: str, manifests_dir: Path, schema, exclude: tuple[str, ...] = (),
+                  groups: tuple[str, ...] = ("variants",)) -> Manifest:
     path = resolve_path(name_or_path, manifests_dir, exclude)
     raw = load_raw(path, manifests_dir, exclude)
-    tables = raw.pop("variants", None)
+    tables = {g: raw.pop(g, None) for g in groups}
     model = validate(raw, schema, path)
     data = model.model_dump(mode="json")
-    variants = {}
-    for name, overrides in _variant_tables(tables, path).items():
-        vmodel = validate(deep_merge(raw, overrides), schema, path, where=f"variant '{name}': ")
-        variants[name] = Variant(name=name, overrides=flatten(overrides), model=vmodel,
-                                 data=vmodel.model_dump(mode="json"))
+    variants: dict[str, Variant] = {}
+    for group in groups:
+        for name, overrides in _variant_tables(tables[group], path, group, groups).items():
+            if name in variants:
+                raise PipelineError(f"{path}: {group}.{name}: the name is already used by "
+                                    f"[{variants[name].group}.{name}] (instance names must be unique)")
+            vmodel = validate(deep_merge(raw, overrides), schema, path, where=f"{group.removesuffix('s')} '{name}': ")
+            variants[name] = Variant(name=name, group=group, overrides=flatten(overrides), model=vmodel,
+                                     data=vmodel.model_dump(mode="json"))
     return Manifest(name=path.stem, path=path, model=model, data=data, variants=variants)
 
 
-def _variant_tables(tables, path: Path) -> dict[str, dict]:
-    """{name: nested overrides} of the `[variants.NAME]` tables; one-line errors for malformed ones."""
+def _variant_tables(tables, path: Path, group: str = "variants", groups: tuple[str, ...] = ("variants",)) -> dict[str, dict]:
+    """{name: nested overrides} of the `[<group>.NAME]` tables; one-line errors for malformed ones."""
     if tables is None:
         return {}
     if not isinstance(tables, dict):
-        raise PipelineError(f"{path}: variants: expected tables [variants.NAME] of overrides, got {tables!r}")
+        raise PipelineError(f"{path}: {group}: expected tables [{group}.NAME] of overrides, got {tables!r}")
     out = {}
     for name, table in tables.items():
         if not VARIANT_NAME.match(name):
-            raise PipelineError(f"{path}: variants.{name}: a variant name must match {VARIANT_NAME.pattern} "
+            raise PipelineError(f"{path}: {group}.{name}: a variant name must match {VARIANT_NAME.pattern} "
                                 f"(it becomes part of instance names like 'stage:{name}')")
         if not isinstance(table, dict):
-            raise PipelineError(f"{path}: variants.{name}: expected a table of overrides, got {table!r}")
+            raise PipelineError(f"{path}: {group}.{name}: expected a table of overrides, got {table!r}")
         nested = nest_dotted(table)
-        for reserved in ("variants", "extends"):
+        for reserved in tuple(groups) + ("extends",):
             if reserved in nested:
-                raise PipelineError(f"{path}: variant '{name}': {reserved}: not allowed inside a variant")
+                raise PipelineError(f"{path}: {group}.{name}: {reserved}: not allowed inside [{group}.{name}]")
         out[name] = nested
     return out
 
@@ -177,10 +188,12 @@ def load_raw(path: Path, manifests_dir: Path, exclude: tuple[str, ...] = (), _ch
 
 
 def deep_merge(base: dict, override: dict) -> dict:
-    """`override` on top of `base`: tables merge key by key; anything else replaces."""
+    """`override` on top of `base`: tables merge key by key, an empty table clears the inherited one,
+    anything else replaces."""
     out = dict(base)
     for k, v in override.items():
-        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        merge = isinstance(v, dict) and v and isinstance(out.get(k), dict)
+        out[k] = deep_merge(out[k], v) if merge else v
     return out
 
 

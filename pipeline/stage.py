@@ -36,8 +36,13 @@ class Stage:
     `name:VARIANT` reading that variant's parameters and its deps' instances of the same variant.
     `deps_all_variants` makes a *gathering* stage instead: it has one instance, which consumes the
     base and every variant instance of each stage named there (`ctx.instances(dep)`), and the
-    variants' overrides (`ctx.variant_overrides`) enter its key. A stage named in both `deps` and
-    `deps_all_variants` is an error.
+    variants' overrides (`ctx.variant_overrides`) enter its key. `gather_groups` limits it to the
+    instances of those manifest groups (e.g. ("benchmarks",)); empty gathers every group. A stage named
+    in both `deps` and `deps_all_variants` is an error.
+
+    `after` names order-only dependencies: they run (and must pass their checks) before this stage, but
+    their content never enters its key and the stage cannot read them (e.g. encode waits for the
+    initial-state audit, yet its features do not depend on the eval states).
     """
 
     name: str
@@ -52,9 +57,11 @@ class Stage:
     env_keys: tuple[str, ...] = ()
     reads_manifest_name: bool = False
     deps_all_variants: tuple[str, ...] = ()
+    gather_groups: tuple[str, ...] = ()
+    after: tuple[str, ...] = ()
 
     def __post_init__(self):
-        for f in ("deps", "sections", "params", "env_keys", "deps_all_variants"):
+        for f in ("deps", "sections", "params", "env_keys", "deps_all_variants", "gather_groups", "after"):
             v = getattr(self, f)
             if isinstance(v, str):
                 raise ValueError(f"stage '{self.name}': {f} must be a tuple of strings, got the string {v!r}")
@@ -63,6 +70,11 @@ class Stage:
         both = sorted(set(self.deps) & set(self.deps_all_variants))
         if both:
             raise ValueError(f"stage '{self.name}': {both[0]!r} is in both deps and deps_all_variants")
+        both = sorted(set(self.after) & set(self.deps + self.deps_all_variants))
+        if both:
+            raise ValueError(f"stage '{self.name}': {both[0]!r} is both a dependency and an order-only `after`")
+        if self.gather_groups and not self.deps_all_variants:
+            raise ValueError(f"stage '{self.name}': gather_groups needs deps_all_variants")
         if isinstance(self.run, str):
             module, sep, func = self.run.partition(":")
             if not sep or not module or not func.isidentifier():
@@ -95,7 +107,11 @@ class Stage:
 
     @property
     def all_deps(self) -> tuple[str, ...]:
-        return self.deps + self.deps_all_variants
+        """Everything that runs before this stage (order-only `after` included)."""
+        return self.deps + self.deps_all_variants + self.after
+
+    def gathers_group(self, group: str) -> bool:
+        return self.gathers and (not self.gather_groups or group in self.gather_groups)
 
     @property
     def keys(self) -> tuple[str, ...]:

@@ -87,7 +87,7 @@ STAGES = [
           params=("benchmark.name", "initial_states.eval_set", "initial_states.eval_seed", "initial_states.eval_count",
                   "initial_states.eval_placement", "audit", "evaluate.tasks", "evaluate.latency"),
           description="eval initial states, proven disjoint from the train ones"),
-    Stage("encode", "stages.encode:run", deps=("collect", "audit"), params=ENCODER + ("encode.backend",),
+    Stage("encode", "stages.encode:run", deps=("collect",), after=("audit",), params=ENCODER + ("encode.backend",),
           data_paths=encoder_weights, description="frozen encoder features of every recorded frame (float16)"),
     Stage("train", "stages.train:run", deps=("encode",),
           params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride") + ENCODER + ("train",),
@@ -112,7 +112,7 @@ STAGES = [
           deps=("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures", "claims"),
           params=("report", "collect.policy"), reads_manifest_name=True,
           export=export_report, description="HTML + Markdown report"),
-    Stage("variants", "stages.variants:run", deps_all_variants=("evaluate",),
+    Stage("variants", "stages.variants:run", deps_all_variants=("evaluate",), gather_groups=("variants",),
           params=("encode.grid", "encode.encoder", "report.title"), reads_manifest_name=True, export=export_variants,
           description="each [variants.NAME] vs the base: frontier, exact McNemar + Holm per fraction, paper findings"),
 ]
@@ -121,7 +121,7 @@ STAGES = [
 
 def build_app() -> App:
     return App(name="ulap", root=ROOT, stages=STAGES, schema=ManifestSchema, packages=("stages", "ulap"),
-               env_keys=ENV_KEYS, canonicalize=canonicalize,
+               env_keys=ENV_KEYS, canonicalize=canonicalize, instance_groups=("benchmarks", "variants"),
                store_dir=os.environ.get("ULAP_ARTIFACTS") or None,    # tests point these at temp dirs
                reports_dir=os.environ.get("ULAP_REPORTS") or None,
                file_checks={".mcap": _mcap_readable})

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[1] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (2, "788105e07d9105ae9026752b8c638e37c57bb3c4577e99c8341283165096bb19")
+PINNED = (3, "23ad0330c6de0e1167ce0bca314161bca7f3cd2aa816e8a4d5f2a9bc677d1c76")
 
 
 def shaping_hash() -> str:

@@ -76,7 +76,7 @@ def test_dotted_and_nested_overrides_give_the_same_instance_key(demo):
 def test_unknown_instances_get_the_closest_match(demo):
     demo.manifest(CUBE)
     err = demo.cli("run", "total:cbe", check=False).stderr
-    assert "unknown stage instance 'total:cbe' (did you mean 'total:cube'?)" in err and "variants of manifest 'base': cube" in err
+    assert "unknown stage instance 'total:cbe' (did you mean 'total:cube'?)" in err and "instances of manifest 'base' ([variants.*]): cube" in err
     assert "unknown stage 'totl' (did you mean 'total'?)" in demo.cli("run", "totl:cube", check=False).stderr
     demo.manifest(BASE)
     assert "manifest 'base' declares no [variants.*]" in demo.cli("run", "total:cube", check=False).stderr
