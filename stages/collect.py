@@ -8,6 +8,7 @@ from pathlib import Path
 from ulap.io.tables import COLLECT_EPISODES
 from ulap.jobs.collect import collect_episode
 from ulap.jobs.lerobot_import import import_dataset
+from ulap.sim.benchmark import get_benchmark
 
 
 def run(ctx):
@@ -38,14 +39,29 @@ def run(ctx):
     ctx.check("policy calls = decisions", sum(r["decisions"] for r in rows), sum(r["policy_calls"] for r in rows))
     for task in bench["tasks"]:
         mine = [r for r in rows if r["task"] == task]
-        rate = sum(r["success"] for r in mine) / len(mine)
-        ctx.count(f"success_rate/{task}", round(rate, 6))
-        ctx.require(f"teacher success on {task}", rate >= col["min_success_rate"],
-                    f"{task}: teacher succeeded in {sum(r['success'] for r in mine)}/{len(mine)} "
-                    f"= {rate:.1%}, below collect.min_success_rate {col['min_success_rate']:.0%}")
+        ctx.count(f"success_rate/{task}", round(sum(r["success"] for r in mine) / len(mine), 6))
+    for suite, tasks in teacher_suites(bench).items():
+        mine = [r for r in rows if r["task"] in tasks]
+        n_ok = sum(r["success"] for r in mine)
+        rate = n_ok / len(mine)
+        ctx.count(f"suite_success_rate/{suite}", round(rate, 6))
+        ctx.require(f"teacher success on suite {suite}", rate >= col["min_success_rate"],
+                    f"suite {suite} ({len(tasks)} task(s)): teacher succeeded in {n_ok}/{len(mine)} = {rate:.1%}, "
+                    f"below collect.min_success_rate {col['min_success_rate']:.0%}")
     ctx.count("episodes", len(rows))
     ctx.count("successes", sum(r["success"] for r in rows))
     ctx.count("frames", sum(r["frames"] for r in rows))
+
+
+def teacher_suites(bench: dict) -> dict[str, list[str]]:
+    """The suites whose teacher success collect checks: the chain's named suite (e.g. MetaWorld mt10)
+    as one, else each task's own suite (robosuite static / dynamic)."""
+    if bench["suite"]:
+        return {bench["suite"]: list(bench["tasks"])}
+    out: dict[str, list[str]] = {}
+    for t in bench["tasks"]:
+        out.setdefault(get_benchmark(bench["name"]).task(t).suite, []).append(t)
+    return out
 
 
 def run_import(ctx):

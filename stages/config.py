@@ -214,7 +214,7 @@ class Latency(Section):
 
 
 class Evaluate(Section):
-    tasks: list[str] = Field(min_length=1)
+    tasks: list[str] = Field(default_factory=list)       # empty: every benchmark task without an exec_horizon override
     fractions: list[str] = Field(default_factory=lambda: [f"{i / 10:.1f}" for i in range(2, 11)], min_length=1)
     families: list[Literal["single", "ensemble"]] = Field(default_factory=lambda: ["single", "ensemble"], min_length=1)
     risk_aware: bool = False
@@ -226,6 +226,9 @@ class Evaluate(Section):
     threads: int = Field(1, ge=1)                       # torch/ORT threads per worker (fixed: results
                                                         # must not depend on the worker count)
     latency: Latency | None = Latency()
+    # false: evaluate on undisturbed scenes although benchmark.disturbances shaped the training rollouts
+    # (the longer-chunk comparison with and without disturbances, paper App. F)
+    disturbances: bool = True
 
     @field_validator("latency", mode="before")
     @classmethod
@@ -300,6 +303,9 @@ class ManifestSchema(Section):
 
     @model_validator(mode="after")
     def _cross(self):
+        if not self.evaluate.tasks:
+            object.__setattr__(self.evaluate, "tasks",
+                               [t for t in self.benchmark.tasks if t not in self.benchmark.exec_horizon])
         for t in self.evaluate.tasks:
             if t not in self.benchmark.tasks:
                 raise ValueError(f"evaluate.tasks: '{t}' is not in benchmark.tasks {self.benchmark.tasks}")

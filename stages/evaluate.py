@@ -13,6 +13,7 @@ from ulap.analysis.summary import (
     latency_table,
     longer_chunk_table,
     summarize,
+    summarize_suites,
 )
 from ulap.analysis.timing import time_breakdown
 from ulap.baselines.conditions import build_memory, calibrate_sp_vla, save_memory
@@ -28,6 +29,7 @@ from ulap.io.tables import (
     TIMING,
 )
 from ulap.jobs.evaluate import evaluate_episode, evaluation_items
+from ulap.sim.benchmark import get_benchmark
 
 
 def rt_cache_memory(ctx, info: dict, tasks: list[str]) -> str:
@@ -65,6 +67,12 @@ def sp_vla_calibration(ctx, info: dict, tasks: list[str], records: list[dict]) -
     return cal
 
 
+def disturbances(p) -> dict | None:
+    """The seeded scene disturbances of the evaluation episodes (None: static scenes)."""
+    on = p["benchmark"]["disturbances"] and p["evaluate"]["disturbances"]
+    return dict(p["benchmark"]["disturbances"]) if on else None
+
+
 def run(ctx):
     info = json.loads(ctx.input("train").file("train.json").read_text())
     records = json.loads(ctx.input("audit").file("eval_states.json").read_text())
@@ -75,8 +83,7 @@ def run(ctx):
                                                  p["initial_states"]["eval_count"], info, records,
                                                  str(ctx.input("train").path), memory, calibration,
                                                  benchmark=p["benchmark"]["name"],
-                                                 disturbances=(dict(p["benchmark"]["disturbances"])
-                                                               if p["benchmark"]["disturbances"] else None))
+                                                 disturbances=disturbances(p))
     results = ctx.map(evaluate_episode, items, desc="episodes")
     rows = [r["row"] for r in results]
     for r in results:
@@ -95,6 +102,14 @@ def run(ctx):
     ctx.mark_volatile("timing.csv")
     ctx.mark_volatile("time_breakdown.csv")
     SUMMARY.write(ctx.out / "summary.csv", summary)
+    bench = get_benchmark(p["benchmark"]["name"])
+    suite_of = {t: bench.task(t).suite for t in sorted({r["task"] for r in rows})}
+    SUMMARY.write(ctx.out / "summary_suites.csv", summarize_suites(rows, suite_of))
+    (ctx.out / "benchmark.json").write_text(json.dumps({   # what the report labels this chain with
+        "name": p["benchmark"]["name"], "suite": p["benchmark"]["suite"], "suite_of": suite_of,
+        "eval_placement": p["initial_states"]["eval_placement"], "policy": p["collect"]["policy"],
+        "disturbances": disturbances(p) is not None, "members": info["members"],
+        "chunk_length": p["benchmark"]["chunk_length"]}, indent=1, sort_keys=True) + "\n")
     COMPARE.write(ctx.out / "compare.csv", compare)
     LATENCY.write(ctx.out / "latency.csv", latency)
     LONGER_CHUNK.write(ctx.out / "longer_chunk.csv", longer)

@@ -20,6 +20,10 @@ def run(ctx):
     summary = SUMMARY.read(ev.file("summary.csv"))
     out = ctx.out / "figures"
     made = {"frontier": build_frontier(summary, out, name="frontier")}
+    suites = SUMMARY.read(ev.file("summary_suites.csv"))
+    if len({r["task"] for r in suites}) > 1:   # per-suite panels (paper: one panel per LIBERO suite)
+        made["frontier_suites"] = build_frontier([r for r in summary if r["task"] == "ALL"] + suites, out,
+                                                 name="frontier_suites", title="Success rate vs VLA-call reduction")
     overall = [r for r in summary if r["task"] == "ALL"]
     if any(r["family"] in ("sp_vla", "rt_cache") for r in overall):  # paper §4.2, Fig. jepa-spvla
         made["baselines"] = build_baselines(overall, out)

@@ -463,3 +463,17 @@ def compare_reruns(rows_a: Iterable[Mapping], rows_b: Iterable[Mapping],
                 fails.add("rerun identical", f"{'/'.join(key)} {col}: first run {a[key][col]!r}, "
                                              f"second {b[key][col]!r}")
     return fails.finish()
+
+
+def summarize_suites(rows: Iterable[Mapping], suite_of: Mapping[str, str]) -> list[dict]:
+    """summary.csv rows per suite (the `task` column holds the suite; paper: per-suite results, e.g.
+    LIBERO's four suites): each suite's tasks pooled, paired with the same reference, Holm across
+    the fractions of each suite. No 'ALL' rows (summary.csv has them)."""
+    pooled = []
+    for r in rows:
+        if r["task"] not in suite_of:
+            raise ValueError(f"episode row of task {r['task']!r}: no suite given for it")
+        pooled.append({**r, "task": suite_of[r["task"]], "init_id": f"{r['task']}/{r['init_id']}"})
+    out = [r for r in summarize(pooled) if r["task"] != ALL]
+    _apply_holm(out, ("family", "task"))
+    return out

@@ -51,8 +51,23 @@ def fig(inp, name, caption, keys):
              "svg": str(inp.file("figures", f"figures/{name}.svg")), "source_keys": keys}]
 
 
-def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
-    """The report's sections (render.render_report's input) from the upstream artifacts."""
+def sections(inp: ReportInputs, manifest: str, policy: str, *, label: str = "", prefix: str = "",
+             claims: bool = True) -> list[dict]:
+    """The sections of one benchmark chain (render.render_report's input) from its upstream artifacts:
+    titles start with `label`, table ids with `prefix` (so one report holds several chains), and the
+    claims audit comes last unless `claims` is False."""
+    out = _chain_sections(inp, manifest, policy)
+    if claims:
+        out.append(claims_section(inp))
+    for sec in out[:len(out) - claims]:
+        if label:
+            sec["title"] = f"{label}: {sec['title']}"
+        for t in sec.get("tables", []):
+            t["id"] = prefix + t["id"]
+    return out
+
+
+def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
     key = {n: inp.key(n) for n in UPSTREAM}
     summary = SUMMARY.read(inp.file("evaluate", "summary.csv"))
     collect_rows = COLLECT_EPISODES.read(inp.file("collect", "episodes.csv"))
@@ -81,6 +96,15 @@ def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
                 "tables": [table("frontier", "Frontier per condition", grid, FRONTIER, [key["evaluate"]])],
                 "figures": fig(inp, "frontier", "Success rate vs VLA-call reduction; star and dashed line: VLA-only; "
                                "green: >= 95 % retention, amber: 90-95 %.", [key["figures"], key["evaluate"]])})
+    if inp.has("evaluate", "summary_suites.csv"):
+        suites = [r for r in SUMMARY.read(inp.file("evaluate", "summary_suites.csv"))
+                  if not r["family"].startswith("latency")]
+        if len({r["task"] for r in suites}) > 1:   # paper: per-suite results (LIBERO's four suites)
+            out.append({"title": "Per suite", "text": "Each suite's tasks pooled; McNemar exact vs VLA-only on the "
+                                                      "same initial states, Holm across the fractions of each suite.",
+                        "tables": [table("frontier_suites", "Frontier per suite (column task = suite)", suites,
+                                         FRONTIER, [key["evaluate"]])],
+                        "figures": fig(inp, "frontier_suites_tasks", "Per-suite panels", [key["figures"]])})
     per_task = [r for r in summary if r["task"] != "ALL" and not r["family"].startswith("latency")]
     out.append({"title": "Per task", "tables": [table("frontier_tasks", "Frontier per task", per_task, FRONTIER, [key["evaluate"]])],
                 "figures": fig(inp, "frontier_tasks", "Per-task panels", [key["figures"]])})
@@ -149,17 +173,21 @@ def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
                                                   ("time_reduction", "percent:1"), ("energy_reduction", "percent:1")],
                                  [key["costs"]])],
                 "figures": fig(inp, "costs", "Time (and energy) per successful episode", [key["figures"]])})
+    return out
+
+
+def claims_section(inp: ReportInputs) -> dict:
+    """The audit of the paper's printed numbers (the claims stage)."""
     claims = CLAIMS.read(inp.file("claims", "claims.csv"))
     counts = {}
     for c in claims:
         counts[c["status"]] = counts.get(c["status"], 0) + 1
-    out.append({"title": "Audit of the paper's reported numbers",
-                "text": f"{len(claims)} claims: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
-                        + ". Full list in claims.md.",
-                "tables": [table("claims", "Claims ledger audit", claims, [("id", "text"), ("status", "text"),
-                                                                ("reported", "text"), ("recomputed", "text"),
-                                                                ("rule", "text")], [key["claims"]])]})
-    return out
+    return {"title": "Audit of the paper's reported numbers",
+            "text": f"{len(claims)} claims: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+                    + ". Full list in claims.md.",
+            "tables": [table("claims", "Claims ledger audit", claims, [("id", "text"), ("status", "text"),
+                                                            ("reported", "text"), ("recomputed", "text"),
+                                                            ("rule", "text")], [inp.key("claims")])]}
 
 
 BASELINES = [("condition", "text"), ("task", "text"), ("selection", "text"), ("episodes", "int"),

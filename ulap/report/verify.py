@@ -31,16 +31,24 @@ def recompute(episodes: list[dict]) -> dict:
     return out
 
 
-def verify(md_text: str, episodes: list[dict]) -> list[str]:
+def verify(md_text: str, episodes: list[dict], prefix: str = "", suite_of: dict | None = None) -> list[str]:
+    """Problems found in the tables of one chain (table ids `prefix` + a VERIFIED_TABLES id, and
+    `frontier_suites` when `suite_of` maps each task to its suite)."""
     truth = recompute(episodes)
+    if suite_of:
+        truth.update({("suite", k[1], k[0]): v for k, v in recompute(
+            [{**e, "task": suite_of[e["task"]]} for e in episodes]).items() if k[1] != "ALL"})
     problems, checked = [], 0
-    for t in parse_markdown_tables(md_text):
-        if t["id"] not in VERIFIED_TABLES:
+    tables = parse_markdown_tables(md_text)
+    for t in tables:
+        tid = t["id"][len(prefix):] if t["id"].startswith(prefix) else None
+        if tid not in VERIFIED_TABLES + (("frontier_suites",) if suite_of else ()):
             continue
         cols = t["columns"]
         for row in t["rows"]:
             cell = dict(zip(cols, row))
-            want = truth.get((cell["condition"], cell["task"]))
+            want = truth.get(("suite", cell["task"], cell["condition"]) if tid == "frontier_suites"
+                             else (cell["condition"], cell["task"]))
             if want is None:
                 problems.append(f"table {t['id']}: row {cell['condition']}/{cell['task']} has no episodes")
                 continue
@@ -50,9 +58,8 @@ def verify(md_text: str, episodes: list[dict]) -> list[str]:
                 if cell[c] != expected:
                     problems.append(f"table {t['id']}: {cell['condition']}/{cell['task']} {c} printed {cell[c]}, "
                                     f"recomputed {expected}")
-    missing = sorted(set(VERIFIED_TABLES[:1]) - {t["id"] for t in parse_markdown_tables(md_text)})
-    if missing:
-        problems.append(f"report.md has no table with id {missing[0]!r}")
+    if prefix + VERIFIED_TABLES[0] not in {t["id"] for t in tables}:
+        problems.append(f"report.md has no table with id {prefix + VERIFIED_TABLES[0]!r}")
     if not checked:
         problems.append("no derived numbers found to verify in report.md")
     return problems

@@ -7,11 +7,12 @@ from .bars import build_costs, build_latency, build_replay, condition_label
 from .common import render, write_figure
 from .frontier import (
            build_baselines,
+           build_benchmarks_frontier,
            build_frontier,
            build_longer_chunk,
            frontier_panel,
 )
 
-__all__ = ["build_frontier", "build_baselines", "build_longer_chunk", "build_latency",
+__all__ = ["build_frontier", "build_baselines", "build_benchmarks_frontier", "build_longer_chunk", "build_latency",
            "build_costs", "build_replay", "frontier_panel", "condition_label", "render",
            "write_figure"]

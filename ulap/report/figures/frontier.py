@@ -267,3 +267,29 @@ def build_longer_chunk(chunk_rows, out_dir, *, ulap_rows=None, name: str = "long
                      "subtitle": "labels: local fraction ρ (VLA-ULAP) or executed horizon H"},
                     panel, description="Call reduction relative to VLA only at its own horizon")
     return write_figure(spec, out_dir, name)
+
+
+def build_benchmarks_frontier(summaries: dict, out_dir, *, name: str = "main_frontier",
+                              families=FRONTIER_FAMILIES) -> list[Path]:
+    """The report's main figure: one frontier panel (task ALL) per benchmark chain, side by side
+    (paper Figs. ulap-fixed / jepa-ulap-fixed / cosmos-ulap-fixed: one panel per base policy x benchmark)."""
+    if not summaries:
+        raise ValueError("main frontier: no benchmark chains")
+    panels, fams = [], set()
+    groups = {}
+    for label, rows in summaries.items():
+        g = _summary_points([r for r in require_rows(rows, f"summary of {label}") if r.get("task") == "ALL"],
+                            f"summary of {label}", set(families))
+        if "ALL" not in g:
+            raise ValueError(f"summary of {label}: no task ALL rows")
+        groups[label] = g["ALL"]
+        fams |= g["ALL"]["families"]
+    order = _family_order(fams)
+    for k, (label, g) in enumerate(groups.items()):
+        panels.append(frontier_panel(g["points"], g["baseline"], label, order, width=300, height=230, prefix=f"b{k}_"))
+    body = {"concat": panels, "columns": min(len(panels), 3),
+            "resolve": {"scale": {"x": "independent", "y": "independent"}}}
+    desc = "Stars/dashed line: VLA-only success; green/amber bands: >=95% / 90-95% retention"
+    return write_figure(top_spec({"text": "Success rate vs VLA-call reduction per benchmark",
+                                  "subtitle": "all tasks of each chain pooled; labels: local fraction ρ"},
+                                 body, description=desc), out_dir, name)

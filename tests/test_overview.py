@@ -1,0 +1,96 @@
+"""The report's opening screen across benchmark chains: selection rule, main table, real-robot table,
+findings, and the verification that recomputes every printed number from episode rows."""
+from ulap.report.overview import (
+    NOT_REPRODUCED,
+    NOT_TESTABLE,
+    REPRODUCED,
+    Chain,
+    chain_label,
+    findings,
+    main_rows,
+    opening_sections,
+    real_robot_rows,
+    select,
+    condition_stats,
+    verify_overview,
+)
+from ulap.report.render import render_report
+
+
+def episodes(spec, task="t"):
+    """spec: {condition: (family, rho, [(success, vla_calls), ...])}"""
+    out = []
+    for cond, (fam, rho, eps) in spec.items():
+        for i, (s, v) in enumerate(eps):
+            out.append({"task": task, "init_id": f"{task}/{i}", "condition": cond, "family": fam, "rho": rho,
+                        "success": s, "vla_calls": v, "delay_steps": None})
+    return out
+
+
+SPEC = {
+    "vla_only": ("vla_only", None, [(1, 10)] * 19 + [(0, 10)]),                # 95 %, 200 calls
+    "single_rho0.5": ("single", "0.5", [(1, 5)] * 19 + [(0, 5)]),            # 95 % at 50 %
+    "single_rho0.8": ("single", "0.8", [(1, 2)] * 17 + [(0, 2)] * 3),        # 85 %: below 95 % retention
+    "ensemble_rho0.5": ("ensemble", "0.5", [(1, 5)] * 20),
+    "ensemble_rho0.8": ("ensemble", "0.8", [(1, 2)] * 19 + [(0, 2)]),        # 95 % at 80 %
+}
+
+
+def chain(name="", bench=None, spec=SPEC, **kw):
+    bench = bench or {"name": "robosuite", "suite": "", "eval_placement": "id", "policy": "teacher",
+                      "suite_of": {"t": "static"}}
+    return Chain(name=name, label=chain_label(name, bench), bench=bench, episodes=episodes(spec), **kw)
+
+
+def test_selection_is_the_largest_reduction_at_95_percent_retention():
+    st = condition_stats(chain().episodes)
+    assert select(st, "single") == "single_rho0.5"
+    assert select(st, "ensemble") == "ensemble_rho0.8"
+    worse = dict(SPEC, **{"single_rho0.5": ("single", "0.5", [(0, 5)] * 20)})
+    assert select(condition_stats(chain(spec=worse).episodes), "single") is None
+
+
+def test_main_rows_and_verification_fail_on_a_changed_number(tmp_path):
+    ch = chain()
+    row = main_rows([ch])[0]
+    assert row["vla_only_success"] == 0.95 and row["single_call_reduction"] == 0.5
+    assert row["ensemble_call_reduction"] == 0.8 and row["ensemble_retention"] == 1.0
+    render_report("t", opening_sections([ch], {}, None, ["k"]), tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert verify_overview(md, [ch]) == []
+    bad = md.replace("| 80.0% |", "| 79.9% |", 1)
+    assert bad != md and any("call_reduction printed 79.9%" in p for p in verify_overview(bad, [ch]))
+    # a selection that is not the largest reduction at >= 95 % is caught as well
+    sel = md.replace("ensemble_rho0.8", "ensemble_rho0.5", 1)
+    assert any("ensemble_condition" in p for p in verify_overview(sel, [ch]))
+
+
+def test_real_robot_rows_follow_the_papers_formula():
+    bench = {"name": "so101", "suite": "pick_place", "eval_placement": "ood", "policy": "teacher",
+             "suite_of": {"t": "pick_place"}}
+    spec = {"vla_only": ("vla_only", None, [(1, 16)] * 9 + [(0, 20)]),
+            "single_rho0.75": ("single", "0.75", [(1, 5)] * 8 + [(0, 6)] * 2),
+            "ensemble_rho0.75": ("ensemble", "0.75", [(1, 4)] * 9 + [(0, 6)]),
+            "single_rho0.5": ("single", "0.5", [(1, 8)] * 10)}
+    ch = chain("so101_ood", bench, spec, costs=[{"condition": "ensemble_rho0.75", "profile": "paper_groot_a6000_jetson",
+                                                  "time_per_success_s": 1.5, "energy_per_success_j": 30.0}])
+    rows = {r["condition"]: r for r in real_robot_rows([ch])}
+    assert set(rows) == {"vla_only", "single_rho0.75", "ensemble_rho0.75"}
+    assert rows["ensemble_rho0.75"]["R"] == 1 - 4 / 16 and rows["single_rho0.75"]["vla_calls_per_success"] == 5
+    assert rows["ensemble_rho0.75"]["placement"] == "OOD" and rows["ensemble_rho0.75"]["time_per_success_s"] == 1.5
+    st = {f["benchmark"]: f for f in findings([ch]) if f["finding"].startswith("real-robot")}
+    assert st["so101 (OOD)"]["status"] == REPRODUCED      # 9/10 vs 9/10 kept
+
+
+def test_findings_mark_reproduced_not_reproduced_and_not_testable():
+    ch = chain(compare=[{"task": "ALL", "family_a": "single", "family_b": "ensemble", "episodes": 20,
+                         "successes_a": 19, "successes_b": 20, "holm_p": 1.0}],
+               longer=[{"exec_horizon": 32, "success_rate": 0.9, "call_reduction": 0.5}])
+    got = {f["finding"]: f["status"] for f in findings([ch])}
+    assert got[">= 95 % retention with >= 45 % fewer VLA calls"] == REPRODUCED
+    assert got["the ensemble adds success on average across fractions"] == REPRODUCED
+    assert got["local prediction beats longer open-loop chunks"] == REPRODUCED        # 95 % vs 90 % at 50 %
+    assert got["under VLA delay, VLA-ULAP raises success"] == NOT_TESTABLE
+    flat = chain(longer=[{"exec_horizon": 32, "success_rate": 0.95, "call_reduction": 0.5}])
+    assert {f["finding"]: f["status"] for f in findings([flat])}["local prediction beats longer open-loop chunks"] \
+        == NOT_REPRODUCED

@@ -1,0 +1,355 @@
+"""The report's opening screen across benchmarks: the main table (paper §4.1: rows = benchmark x base
+policy; VLA-only success, then the selected single and ensemble points), the real-robot style table
+for SO-101 (paper App. "Real robot": mean VLA calls per successful episode, R), and the paper's
+findings beside ours, each marked reproduced / not reproduced / not testable here.
+
+Every derived number is computed from the per-episode rows of each chain's `evaluate` artifact, and
+`verify_overview` recomputes the printed ones from those rows again.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from fractions import Fraction
+
+from ulap.report.render import format_value, parse_markdown_tables
+
+RETAIN = 0.95          # paper: the green band, ">= 95 % success-rate retention"
+REPRODUCED, NOT_REPRODUCED, NOT_TESTABLE = "reproduced", "not reproduced", "not testable here"
+REAL_ROBOT_RHO = Fraction(3, 4)   # paper App. "Real robot": requested local fraction 0.75
+REAL_ROBOT_PROFILE = "paper_groot_a6000_jetson"
+
+
+@dataclass
+class Chain:
+    """One benchmark chain of the experiment, as the report sees it."""
+    name: str                    # instance suffix ("" = the base manifest)
+    label: str                   # e.g. "metaworld (mt10)"
+    bench: dict                  # evaluate's benchmark.json
+    episodes: list[dict]         # evaluate's episodes.csv rows (typed)
+    compare: list[dict] = field(default_factory=list)
+    longer: list[dict] = field(default_factory=list)
+    costs: list[dict] = field(default_factory=list)
+
+    @property
+    def prefix(self) -> str:
+        """Table-id prefix of this chain's sections ("" for the base chain)."""
+        return f"{self.name}." if self.name else ""
+
+
+def chain_label(name: str, bench: dict) -> str:
+    label = bench["name"] + (f" {bench['suite']}" if bench.get("suite") else "")
+    if bench.get("eval_placement", "id") != "id":
+        label += f" ({bench['eval_placement'].upper()} placements)"
+    if bench.get("disturbances"):
+        label += ", disturbed"
+    return label
+
+
+# ---- metrics straight from episode rows -------------------------------------------------------
+def condition_stats(episodes: list[dict]) -> dict[str, dict]:
+    """condition -> family, rho, n, successes, vla_calls, success_rate, retention, call_reduction (all
+    tasks pooled, paper App. B: call reduction = 1 - sum C_hybrid / sum C_VLA-only, failures included)."""
+    agg: dict[str, dict] = {}
+    for e in episodes:
+        a = agg.setdefault(e["condition"], {"family": e["family"], "rho": e["rho"], "n": 0, "s": 0, "v": 0,
+                                            "v_succ": 0})
+        a["n"] += 1
+        a["s"] += int(e["success"])
+        a["v"] += int(e["vla_calls"])
+        a["v_succ"] += int(e["vla_calls"]) if int(e["success"]) else 0
+    ref = next((a for a in agg.values() if a["family"] == "vla_only"), None)
+    for a in agg.values():
+        a["success_rate"] = a["s"] / a["n"]
+        a["retention"] = a["success_rate"] / ref["success_rate"] if ref and ref["s"] else None
+        a["call_reduction"] = 1 - a["v"] / ref["v"] if ref and ref["v"] else None
+        a["calls_per_success"] = a["v_succ"] / a["s"] if a["s"] else None
+    return agg
+
+
+def select(stats: dict[str, dict], family: str) -> str | None:
+    """The selected point of a family (paper §4.1 reports it so): the condition with the largest call
+    reduction among those retaining >= 95 % of VLA-only success; ties by success. None if none does."""
+    ok = [(s["call_reduction"], s["success_rate"], c) for c, s in stats.items()
+          if s["family"] == family and s["retention"] is not None and s["call_reduction"] is not None
+          and s["retention"] >= RETAIN - 1e-12]
+    return max(ok)[2] if ok else None
+
+
+MAIN = [("benchmark", "text"), ("base_policy", "text"), ("episodes", "int"), ("vla_only_success", "percent:1")] + [
+    (f"{fam}_{c}", fmt) for fam in ("single", "ensemble")
+    for c, fmt in (("condition", "text"), ("success", "percent:1"), ("retention", "percent:1"),
+                   ("call_reduction", "percent:1"))]
+
+
+def main_rows(chains: list[Chain]) -> list[dict]:
+    rows = []
+    for ch in chains:
+        st = condition_stats(ch.episodes)
+        ref = next((s for s in st.values() if s["family"] == "vla_only"), None)
+        row = {"benchmark": ch.label, "base_policy": ch.bench.get("policy", ""), "chain": ch.name,
+               "episodes": ref["n"] if ref else None, "vla_only_success": ref["success_rate"] if ref else None}
+        for fam in ("single", "ensemble"):
+            c = select(st, fam)
+            row[f"{fam}_condition"] = c or "none >= 95 %"
+            for k, src in (("success", "success_rate"), ("retention", "retention"), ("call_reduction", "call_reduction")):
+                row[f"{fam}_{k}"] = st[c][src] if c else None
+        rows.append(row)
+    return rows
+
+
+REAL_ROBOT = [("placement", "text"), ("condition", "text"), ("episodes", "int"), ("successes", "int"),
+              ("success_rate", "percent:1"), ("vla_calls_per_success", "fixed:2"), ("R", "percent:1"),
+              ("time_per_success_s", "fixed:3"), ("energy_per_success_j", "fixed:2")]
+
+
+def real_robot_rows(chains: list[Chain]) -> list[dict]:
+    """Paper App. "Real robot" (Table physical-single-ensemble): per placement set, VLA-only and the
+    single and ensemble predictors at rho = 0.75; R = 1 - mean C_ULAP,success / mean C_VLA,success;
+    time and energy per successful episode under the paper's GR00T A6000 + Jetson profile."""
+    rows = []
+    for ch in chains:
+        if ch.bench["name"] != "so101":
+            continue
+        st = condition_stats(ch.episodes)
+        ref = next((c for c, s in st.items() if s["family"] == "vla_only"), None)
+        picked = [ref] + [c for c, s in st.items() if s["family"] in ("single", "ensemble")
+                          and s["rho"] is not None and Fraction(s["rho"]).limit_denominator(1000) == REAL_ROBOT_RHO]
+        priced = {r["condition"]: r for r in ch.costs if r["profile"] == REAL_ROBOT_PROFILE}
+        base_cps = st[ref]["calls_per_success"] if ref else None
+        for c in [c for c in picked if c]:
+            s = st[c]
+            cps = s["calls_per_success"]
+            rows.append({"placement": ch.bench.get("eval_placement", "id").upper(), "condition": c, "chain": ch.name,
+                         "episodes": s["n"], "successes": s["s"], "success_rate": s["success_rate"],
+                         "vla_calls_per_success": cps,
+                         "R": 1 - cps / base_cps if cps is not None and base_cps else None,
+                         "time_per_success_s": priced.get(c, {}).get("time_per_success_s"),
+                         "energy_per_success_j": priced.get(c, {}).get("energy_per_success_j")})
+    return rows
+
+
+LONGER = [("benchmark", "text"), ("scenes", "text"), ("condition", "text"), ("success", "percent:1"),
+          ("call_reduction", "percent:1"), ("ulap_condition", "text"), ("ulap_success", "percent:1"),
+          ("ulap_call_reduction", "percent:1")]
+
+
+def longer_rows(chains: list[Chain]) -> list[dict]:
+    """Paper App. F across chains: VLA-only executing H' > H actions per call beside the single
+    predictor's point with the smallest call reduction at least as large, in disturbed and static scenes."""
+    rows = []
+    for ch in chains:
+        st = condition_stats(ch.episodes)
+        for c, s in st.items():
+            if s["family"] != "longer_chunk" or s["call_reduction"] is None:
+                continue
+            match = sorted((u["call_reduction"], u2) for u2, u in st.items() if u["family"] == "single"
+                           and u["call_reduction"] is not None and u["call_reduction"] >= s["call_reduction"])
+            m = match[0][1] if match else None
+            rows.append({"benchmark": ch.label, "scenes": "disturbed" if ch.bench.get("disturbances") else "static",
+                         "condition": c, "success": s["success_rate"], "call_reduction": s["call_reduction"],
+                         "ulap_condition": m or "none", "ulap_success": st[m]["success_rate"] if m else None,
+                         "ulap_call_reduction": st[m]["call_reduction"] if m else None})
+    return rows
+
+
+# ---- the paper's findings beside ours ----------------------------------------------------------
+FINDINGS = [("finding", "text"), ("benchmark", "text"), ("paper", "text"), ("ours", "text"), ("status", "text")]
+
+
+def _pct(x) -> str:
+    return format_value(x, "percent:1")
+
+
+def findings(chains: list[Chain], latency_rows: dict[str, list[dict]] | None = None) -> list[dict]:
+    out = []
+    for ch in chains:
+        st = condition_stats(ch.episodes)
+        # paper §4.1: >= 95 % retention with 45.3-77.3 % fewer VLA calls on every benchmark
+        best = [(st[c]["call_reduction"], fam, c) for fam in ("single", "ensemble") if (c := select(st, fam))]
+        if best:
+            cr, fam, c = max(best)
+            ours = f"{c}: {_pct(st[c]['retention'])} retention at {_pct(cr)} fewer calls"
+            status = REPRODUCED if cr >= 0.453 else NOT_REPRODUCED
+        else:
+            ours, status = "no fraction keeps >= 95 % retention", NOT_REPRODUCED
+        out.append({"finding": ">= 95 % retention with >= 45 % fewer VLA calls", "benchmark": ch.label,
+                    "paper": "95.0-98.5 % retention at 45.3-77.3 % fewer calls (four benchmarks)",
+                    "ours": ours, "status": status})
+        # paper §4.1: ensembling adds success at high fractions (mean gain 0.68-0.99 pp over nine fractions)
+        pairs = [r for r in ch.compare if r["task"] == "ALL" and (r["family_a"], r["family_b"]) == ("single", "ensemble")]
+        if pairs:
+            gains = [(r["successes_b"] - r["successes_a"]) / r["episodes"] for r in pairs]
+            mean = sum(gains) / len(gains)
+            low_p = min(r["holm_p"] for r in pairs if r["holm_p"] is not None)
+            out.append({"finding": "the ensemble adds success on average across fractions", "benchmark": ch.label,
+                        "paper": "mean +0.99 pp (GR00T), +0.68 pp (VLA-JEPA)",
+                        "ours": f"mean {format_value(mean, 'pp:2')} over {len(gains)} fractions (min Holm p {low_p:.2g})",
+                        "status": REPRODUCED if mean > 0 else NOT_REPRODUCED})
+        # paper App. F: fresh local predictions beat longer open-loop chunks at matched call reduction
+        if ch.longer:
+            h = max(ch.longer, key=lambda r: r["exec_horizon"])
+            match = sorted((s["call_reduction"], c) for c, s in st.items() if s["family"] == "single"
+                           and s["call_reduction"] is not None and s["call_reduction"] >= h["call_reduction"])
+            if match:
+                c = match[0][1]
+                better = st[c]["success_rate"] > h["success_rate"]
+                out.append({"finding": "local prediction beats longer open-loop chunks", "benchmark": ch.label,
+                            "paper": "VLA-ULAP above every H' at matched call reduction (App. F)",
+                            "ours": f"{c} {_pct(st[c]['success_rate'])} at {_pct(st[c]['call_reduction'])} vs "
+                                    f"H'={h['exec_horizon']} {_pct(h['success_rate'])} at {_pct(h['call_reduction'])}"
+                                    + (" (disturbed scenes)" if ch.bench.get("disturbances") else " (static scenes)"),
+                            "status": REPRODUCED if better else NOT_REPRODUCED})
+        # paper Fig. jepa-spvla: VLA-ULAP dominates SP-VLA and standalone RT-Cache
+        base = [(c, s) for c, s in st.items() if s["family"] in ("sp_vla", "rt_cache") and s["call_reduction"] is not None]
+        if base:
+            ulap = [s for s in st.values() if s["family"] in ("single", "ensemble") and s["call_reduction"] is not None]
+            beaten = [c for c, b in base if not any(u["call_reduction"] >= b["call_reduction"]
+                                                    and u["success_rate"] >= b["success_rate"] for u in ulap)]
+            out.append({"finding": "VLA-ULAP dominates SP-VLA and RT-Cache", "benchmark": ch.label,
+                        "paper": "higher success at every speedup (LIBERO x VLA-JEPA)",
+                        "ours": "dominated: all " + str(len(base)) if not beaten else "not dominated: " + ", ".join(beaten),
+                        "status": REPRODUCED if not beaten else NOT_REPRODUCED})
+        lat = (latency_rows or {}).get(ch.name) or []
+        if lat:
+            ulap = [r for r in lat if r["condition"].startswith("latency_ulap")]
+            vla = [r for r in lat if r["condition"].startswith("latency_vla_only")]
+            if ulap and vla:
+                gain = ulap[0]["success_rate"] - vla[0]["success_rate"]
+                p = ulap[0]["mcnemar_p"]
+                out.append({"finding": "under VLA delay, VLA-ULAP raises success", "benchmark": ch.label,
+                            "paper": "+11.0 / +15.5 pp (LIBERO-Safety, two tasks)",
+                            "ours": f"{format_value(gain, 'pp:1')} (exact McNemar p {p:.2g})" if p is not None
+                                    else format_value(gain, "pp:1"),
+                            "status": REPRODUCED if gain > 0 and p is not None and p < 0.05 else NOT_REPRODUCED})
+    robot = real_robot_rows(chains)
+    for r in robot:
+        if r["condition"].startswith("ensemble"):
+            ref = next(x for x in robot if x["chain"] == r["chain"] and x["condition"] == "vla_only")
+            kept = ref["success_rate"] and r["success_rate"] / ref["success_rate"] >= RETAIN - 1e-12
+            out.append({"finding": "real-robot protocol: rho 0.75 ensemble keeps success, R ~ 70 %",
+                        "benchmark": f"so101 ({r['placement']})",
+                        "paper": "R = 70.3 % / 71.9 % (ping-pong / glue-stick), more successes than GR00T-only",
+                        "ours": f"{r['successes']}/{r['episodes']} vs VLA-only {ref['successes']}/{ref['episodes']}, "
+                                f"R = {_pct(r['R'])}", "status": REPRODUCED if kept else NOT_REPRODUCED})
+    if not any(lat for lat in (latency_rows or {}).values()):
+        out.append({"finding": "under VLA delay, VLA-ULAP raises success", "benchmark": "-",
+                    "paper": "+11.0 / +15.5 pp (LIBERO-Safety)", "ours": "no latency-aware runs in this manifest",
+                    "status": NOT_TESTABLE})
+    return out
+
+
+# ---- verification -----------------------------------------------------------------------------
+def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
+    """Re-read the main and real-robot tables from report.md and recompute each derived number from the
+    episode rows with ulap.report.verify.recompute (independent of the code that built the tables),
+    including that the printed selection is the largest call reduction at >= 95 % retention."""
+    from ulap.report.verify import recompute
+
+    by_label = {c.label: c for c in chains}
+    problems, checked = [], 0
+    tables = {t["id"]: t for t in parse_markdown_tables(md_text)}
+    if "main" not in tables:
+        return ["report.md has no table with id 'main'"]
+    for row in tables["main"]["rows"]:
+        cell = dict(zip(tables["main"]["columns"], row))
+        ch = by_label.get(cell["benchmark"])
+        if ch is None:
+            problems.append(f"table main: row {cell['benchmark']!r} is no chain of this experiment")
+            continue
+        truth = recompute(ch.episodes)
+        family = {e["condition"]: e["family"] for e in ch.episodes}
+        want = {"episodes": sum(1 for e in ch.episodes if e["condition"] == "vla_only"),
+                "vla_only_success": truth[("vla_only", "ALL")]["success_rate"]}
+        for fam in ("single", "ensemble"):
+            ok = [(t["call_reduction"], t["success_rate"], c) for (c, task), t in truth.items() if task == "ALL"
+                  and family[c] == fam and t["retention"] is not None and t["retention"] >= RETAIN - 1e-12]
+            c = max(ok)[2] if ok else None
+            want[f"{fam}_condition"] = c or "none >= 95 %"
+            for k, src in (("success", "success_rate"), ("retention", "retention"), ("call_reduction", "call_reduction")):
+                want[f"{fam}_{k}"] = truth[(c, "ALL")][src] if c else None
+        for col, f in MAIN[2:]:
+            checked += 1
+            if cell[col] != format_value(want[col], f):
+                problems.append(f"table main: {cell['benchmark']} {col} printed {cell[col]}, recomputed "
+                                f"{format_value(want[col], f)}")
+    if "real_robot" in tables:
+        for row in tables["real_robot"]["rows"]:
+            cell = dict(zip(tables["real_robot"]["columns"], row))
+            ch = next((c for c in chains if c.bench["name"] == "so101"
+                       and c.bench.get("eval_placement", "id").upper() == cell["placement"]), None)
+            eps = [e for e in (ch.episodes if ch else []) if e["condition"] == cell["condition"]]
+            ref = [e for e in (ch.episodes if ch else []) if e["condition"] == "vla_only"]
+            if not eps or not ref:
+                problems.append(f"table real_robot: row {cell['placement']}/{cell['condition']} has no episodes")
+                continue
+            wins = [e for e in eps if int(e["success"])]
+            ref_wins = [e for e in ref if int(e["success"])]
+            cps = sum(e["vla_calls"] for e in wins) / len(wins) if wins else None
+            ref_cps = sum(e["vla_calls"] for e in ref_wins) / len(ref_wins) if ref_wins else None
+            want = {"episodes": len(eps), "successes": len(wins), "success_rate": len(wins) / len(eps),
+                    "vla_calls_per_success": cps, "R": 1 - cps / ref_cps if cps is not None and ref_cps else None}
+            for col, f in REAL_ROBOT[2:7]:
+                checked += 1
+                if cell[col] != format_value(want[col], f):
+                    problems.append(f"table real_robot: {cell['placement']}/{cell['condition']} {col} printed "
+                                    f"{cell[col]}, recomputed {format_value(want[col], f)}")
+    if "longer_scenes" in tables:
+        for row in tables["longer_scenes"]["rows"]:
+            cell = dict(zip(tables["longer_scenes"]["columns"], row))
+            ch = by_label.get(cell["benchmark"])
+            truth = recompute(ch.episodes) if ch else {}
+            for cond, cols in ((cell["condition"], ("success", "call_reduction")),
+                               (cell["ulap_condition"], ("ulap_success", "ulap_call_reduction"))):
+                if cond == "none":
+                    continue
+                want = truth.get((cond, "ALL"))
+                if want is None:
+                    problems.append(f"table longer_scenes: {cell['benchmark']}/{cond} has no episodes")
+                    continue
+                for col, src in zip(cols, ("success_rate", "call_reduction")):
+                    checked += 1
+                    if cell[col] != format_value(want[src], "percent:1"):
+                        problems.append(f"table longer_scenes: {cell['benchmark']}/{cond} {col} printed "
+                                        f"{cell[col]}, recomputed {format_value(want[src], 'percent:1')}")
+    if not checked:
+        problems.append("no derived numbers found to verify in the main table")
+    return problems
+
+
+# ---- the opening screen -----------------------------------------------------------------------
+def opening_sections(chains: list[Chain], latency: dict[str, list[dict]], figure: list | None,
+                     keys: list[str]) -> list[dict]:
+    """Main table, main frontier figure, findings, and (with SO-101 chains) the real-robot table."""
+    from ulap.report.sections import table
+
+    rows = main_rows(chains)
+    found = findings(chains, latency)
+    counts = {s: sum(f["status"] == s for f in found) for s in (REPRODUCED, NOT_REPRODUCED, NOT_TESTABLE)}
+    text = [f"{len(chains)} benchmark chain(s). Selected point per family: the largest VLA-call reduction that "
+            f"keeps >= 95 % of VLA-only success (paper §4.1 reports its points so); 'none >= 95 %' when no "
+            f"fraction does. Base policy: the scripted privileged-state teacher standing in for the VLA.",
+            "Findings: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + "."]
+    out = [{"title": "Main results across benchmarks", "text": text,
+            "tables": [table("main", "Main table: benchmark x base policy (success, retention vs VLA-only, "
+                             "call reduction; all tasks of the chain pooled)", rows, MAIN, keys)],
+            "figures": figure or []},
+           {"title": "The paper's findings beside ours",
+            "tables": [table("findings", "Paper finding, its number, ours, and whether it reproduces here",
+                             found, FINDINGS, keys)]}]
+    longer = longer_rows(chains)
+    if longer and len({r["scenes"] for r in longer}) > 1:
+        out.append({"title": "Longer open-loop chunks vs local prediction, with and without disturbances (paper App. F)",
+                    "text": "Static scenes never make a privileged plan stale, so executing longer chunks costs nothing "
+                            "there; seeded pushes and actuation noise (benchmark.disturbances) make the stale tail "
+                            "of a long chunk miss. Each H' row sits beside the single-predictor point with the "
+                            "smallest call reduction at least as large.",
+                    "tables": [table("longer_scenes", "VLA-only with H' actions per call vs VLA-ULAP, disturbed and "
+                                     "static scenes", longer, LONGER, keys)]})
+    robot = real_robot_rows(chains)
+    if robot:
+        out.append({"title": "SO-101 in the paper's real-robot protocol (App. \"Real robot\")",
+                    "text": "Train placements (ID) vs held-out placements (OOD); rho = 0.75; single vs ensemble; "
+                            "R = 1 - mean VLA calls per successful episode / VLA-only's (the paper's formula); time "
+                            f"and energy per successful episode under the {REAL_ROBOT_PROFILE} profile.",
+                    "tables": [table("real_robot", "Real-robot style evaluation on SO-101", robot, REAL_ROBOT, keys)]})
+    return out
