@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
 
-.PHONY: all smoke ablations test bench status verify clean setup chromium $(STAGES)
+.PHONY: all smoke ablations mt50 run test bench status verify clean setup chromium $(STAGES)
 
 all: $(STAMP)
 	$(ULAP) run --manifest default $(ARGS)
@@ -25,6 +25,15 @@ smoke: $(STAMP)
 # `$(ULAP) run --manifest ablations` also builds each variant's own replay/plan/costs/figures/report.
 ablations: $(STAMP)
 	$(ULAP) run report variants --manifest ablations $(ARGS)
+
+# MetaWorld MT50, four suites at 50 eval states per task (README: hours on 2 cores; made for Ray:
+# `make mt50 ARGS="--executor ray --ray-address auto"`).
+mt50: $(STAMP)
+	$(ULAP) run --manifest metaworld_mt50 $(ARGS)
+
+# One stage instance of a chain: `make run STAGE=evaluate:metaworld` (see `make status`).
+run: $(STAMP)
+	$(ULAP) run $(STAGE) --manifest $(MANIFEST) $(ARGS)
 
 test: $(STAMP) chromium
 	$(PY) -m pytest $(ARGS)

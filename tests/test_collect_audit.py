@@ -73,3 +73,34 @@ def test_audit_fails_when_sets_overlap(tmp_path):
     assert "train/eval initial states disjoint" in line and "lift/train/0000" in line and "distance 0" in line
     assert not (tmp_path / "artifacts" / "audit").exists() or not any((tmp_path / "artifacts" / "audit").glob("*/manifest.json"))
     assert not (tmp_path / "artifacts" / "encode").exists()
+
+
+METAWORLD = """
+[experiment]
+name = "tiny_metaworld"
+[benchmark]
+name = "metaworld"
+tasks = ["reach-v3"]
+camera_size = 64
+[initial_states]
+eval_count = 2
+eval_set = "train"
+eval_seed = 1000
+[collect]
+attempts = 2
+min_success_rate = 0.5
+[evaluate]
+latency = false
+"""
+
+
+def test_overlapping_metaworld_initial_states_stop_the_dag_with_one_line(tmp_path):
+    path = tmp_path / "overlap_mw.toml"
+    path.write_text(METAWORLD)
+    proc = run(tmp_path, "run", "train", "--manifest", str(path), "--workers", "1", check=False)
+    assert proc.returncode == 3, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and "train/eval initial states disjoint" in errors[0]
+    assert "reach-v3/train/0000" in errors[0] and "distance 0" in errors[0]
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "artifacts" / "encode").exists()     # encode runs after the audit, never before
