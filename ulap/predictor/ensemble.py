@@ -14,6 +14,12 @@ are small per-step axis-angle deltas, averaged component-wise like the position 
 always was); the SO(3) average applies to a layout's rotation dims only with `absolute_rotation=True`
 (absolute Euler targets, App. B CALVIN), and a layout without rotation dims has none to average.
 Without a layout: bounds [-1, 1], the last dim is the gripper (robosuite's 7-D convention).
+
+Two ways to run the K members on the shared features, equal within float rounding (tested):
+`member_chunks` / `MembersGraph` one member after another (the reference; offline callers such as the
+replay data and the risk embeddings keep its exact bits), and `batched_chunks` / `stacked`, all K in
+one batched pass (ulap/predictor/stacked.py), which the local path runs. `local_members` picks the
+module the local path runs and falls back to MembersGraph, saying why, where stacking is impossible.
 """
 from __future__ import annotations
 
@@ -22,6 +28,9 @@ import torch
 from torch import nn
 
 from ulap.predictor.model import ULAP, ULAPConfig
+from ulap.predictor.stacked import StackedMembers, unstackable_reason
+
+MEMBER_PATHS = ("batched", "per-member")
 
 
 class EnsembleError(ValueError):
@@ -43,6 +52,19 @@ class MemberGraph(nn.Module):
         h = (history - self.history_mean) / self.history_std
         actions, embedding = self.model(features, p, h, task, language)
         return actions * self.action_std + self.action_mean, embedding
+
+
+class MembersGraph(nn.Module):
+    """The K members one after another: shared features in, stacked raw chunks [K, B, H, Da] and
+    embeddings [K, B, fusion_dim] out (the reference StackedMembers is tested against)."""
+
+    def __init__(self, graphs: list[MemberGraph]):
+        super().__init__()
+        self.graphs = nn.ModuleList(graphs)
+
+    def forward(self, features, proprio, history, task, language=None):
+        outs = [g(features, proprio, history, task, language) for g in self.graphs]
+        return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
 
 
 def binarize_gripper(actions: np.ndarray, dims=(-1,), low=-1.0, high=1.0) -> np.ndarray:
@@ -104,7 +126,7 @@ def combine_chunks(chunks: np.ndarray, low, high, gripper_dims=(-1,), binarize: 
 
 
 class Ensemble:
-    """K predictors sharing one feature computation; `predict` -> (actions [B, H, Da], embeddings [K, B, 256])."""
+    """K predictors sharing one feature computation; `predict` -> (actions [B, H, Da], embeddings [K, B, fusion_dim])."""
 
     def __init__(self, members, action_low=None, action_high=None, gripper_dims=(-1,), binarize: bool = True,
                  rotation_dims=None, rotation_seq: str = "xyz", layout=None, absolute_rotation: bool = False):
@@ -136,9 +158,28 @@ class Ensemble:
             raise EnsembleError("ensemble: action_low exceeds action_high")
         self.gripper_dims, self.binarize = tuple(gripper_dims), binarize
         self.rotation_dims, self.rotation_seq = rotation_dims, rotation_seq
+        self.unstackable = unstackable_reason(config)   # None: the members can run as StackedMembers
+        self._stacked = None
 
     def __len__(self) -> int:
         return len(self.members)
+
+    @property
+    def stacked(self) -> StackedMembers:
+        """All members as one batched module (built on first use; eval mode). StackingError where
+        `self.unstackable` says why not."""
+        if self._stacked is None:
+            self._stacked = StackedMembers(self.graphs).eval()
+        return self._stacked
+
+    def local_members(self, path: str = "batched") -> tuple[nn.Module, str]:
+        """(module, path used) for the local path: `stacked` for "batched" unless the config cannot be
+        stacked (then MembersGraph, path "per-member"); MembersGraph for "per-member"."""
+        if path not in MEMBER_PATHS:
+            raise EnsembleError(f"members path {path!r}: expected one of {MEMBER_PATHS}")
+        if path == "batched" and self.unstackable is None:
+            return self.stacked, "batched"
+        return MembersGraph(self.graphs).eval(), "per-member"
 
     def check_inputs(self, features, proprio, history, task, language=None):
         c = self.config
@@ -163,7 +204,8 @@ class Ensemble:
         return out if c.language_dim is not None else out + [None]
 
     def member_chunks(self, features, proprio, history, task, language=None):
-        """Denormalized (unclipped) chunks [K, B, H, Da] and embeddings [K, B, 256], float32 numpy."""
+        """Denormalized (unclipped) chunks [K, B, H, Da] and embeddings [K, B, fusion_dim], float32
+        numpy, member by member."""
         args = self.check_inputs(features, proprio, history, task, language)
         chunks, embs = [], []
         with torch.inference_mode():
@@ -172,6 +214,16 @@ class Ensemble:
                 chunks.append(a.numpy())
                 embs.append(e.numpy())
         return np.stack(chunks), np.stack(embs)
+
+    def batched_chunks(self, features, proprio, history, task, language=None):
+        """`member_chunks` computed by `stacked` (all K members in one batched pass), equal within float
+        rounding; member by member where the config cannot be stacked (`self.unstackable`)."""
+        if self.unstackable is not None:
+            return self.member_chunks(features, proprio, history, task, language)
+        args = self.check_inputs(features, proprio, history, task, language)
+        with torch.inference_mode():
+            chunks, embs = self.stacked(*args)
+        return chunks.numpy(), embs.numpy()
 
     def combine(self, chunks: np.ndarray) -> np.ndarray:
         return combine_chunks(chunks, self.low, self.high, self.gripper_dims, self.binarize,

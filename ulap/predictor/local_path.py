@@ -1,17 +1,26 @@
 """The batch-1 local decision (paper §4.4 "A lightweight local fast path"): encode the current views
 once (one batch of V views), run the K predictors on the shared features, average (App. B rules).
 
+The K members run as one batched computation (`StackedMembers`, ulap/predictor/stacked.py: stacked
+weights, one batched matmul per Linear, attention with K folded into the batch) after the one encoder
+pass; `members="per-member"` runs them one after another instead (MembersGraph, the reference), and so
+does a config StackedMembers does not implement (`LocalPredictor.fallback` says why).
 Backends: `torch` (float32 eager, the reference); `onnx` (ONNX Runtime, float32: encoder and all K
 members exported as ONE graph `local.onnx`, so one session and one thread pool serve the whole call;
 two sessions back to back were ~2x slower here because each pool's idle spinning starves the other);
-`onnx-int8` (the same graph with the predictors' MatMul/Gemm weights dynamically quantized to int8,
-encoder left float32). Files are exported deterministically into the caller's directory (no global
-caches). Tolerances vs the torch reference (tested) on the averaged, clipped actions before gripper
-binarization: ONNX_TOLERANCE (float32) and INT8_TOLERANCE (int8), absolute, in action units.
+`onnx-int8` (one graph too, with the members one after another, because the dynamic quantizer only
+handles 2-D weights: the predictors' MatMul/Gemm weights quantized to int8, encoder left float32).
+Device (`device=`): `auto` runs on CUDA when torch.cuda.is_available() (torch backend; the onnx backend
+when ONNX Runtime has its CUDA provider, else it stays on the CPU), `cpu`, or `cuda[:N]` (an error
+where unavailable; onnx-int8 is CPU only); float32 on either device. Files are exported
+deterministically into the caller's directory (no global caches). Tolerances vs the torch reference
+(tested) on the averaged, clipped actions before gripper binarization: ONNX_TOLERANCE (float32) and
+INT8_TOLERANCE (int8), absolute, in action units.
 `OnnxEncoder` is the same float32 encoder graph with a dynamic batch, for caching features in bulk.
 """
 from __future__ import annotations
 
+import copy
 import io
 import warnings
 from pathlib import Path
@@ -21,7 +30,9 @@ import torch
 from torch import nn
 
 from ulap.predictor.encoders import FrozenEncoder, check_images, resize_batch
-from ulap.predictor.ensemble import Ensemble, EnsembleError, MemberGraph, combine_chunks
+from ulap.predictor.device import DeviceError, resolve_device
+from ulap.predictor.ensemble import MEMBER_PATHS, Ensemble, EnsembleError, MembersGraph, combine_chunks
+from ulap.predictor.stacked import StackedMembers
 
 ONNX_TOLERANCE = 1e-3   # float32 ONNX vs float32 torch (measured ~1e-7)
 INT8_TOLERANCE = 2e-2   # int8 predictor weights (measured ~3e-3 with action std 0.3-0.5)
@@ -32,22 +43,10 @@ class FastPathError(ValueError):
     """Bad fast-path configuration or input (one line)."""
 
 
-class MembersGraph(nn.Module):
-    """All K members in one graph: shared features in, stacked raw chunks [K, B, H, Da] and embeddings out."""
-
-    def __init__(self, graphs: list[MemberGraph]):
-        super().__init__()
-        self.graphs = nn.ModuleList(graphs)
-
-    def forward(self, features, proprio, history, task, language=None):
-        outs = [g(features, proprio, history, task, language) for g in self.graphs]
-        return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
-
-
 class LocalGraph(nn.Module):
     """Pixels [V, 3, 224, 224] (float 0..255) -> encoder -> shared features [1, V, C, g, g] -> K members."""
 
-    def __init__(self, encoder_module: nn.Module, members: MembersGraph):
+    def __init__(self, encoder_module: nn.Module, members: nn.Module):
         super().__init__()
         self.encoder, self.members = encoder_module, members
 
@@ -55,19 +54,26 @@ class LocalGraph(nn.Module):
         return self.members(self.encoder(images).unsqueeze(0), proprio, history, task, language)
 
 
-def _export(module: nn.Module, args: tuple, names_in: list[str], names_out: list[str], path: Path,
-            dynamic_axes: dict | None = None) -> None:
-    """Deterministic legacy (TorchScript) ONNX export; the bytes depend only on the weights and shapes."""
+def _export(module: nn.Module, args: tuple, names_in: list[str], names_out: list[str], path: Path | None,
+            dynamic_axes: dict | None = None) -> bytes:
+    """Deterministic legacy (TorchScript) ONNX export; the bytes depend only on the weights and shapes.
+    Written to `path` unless it is None; returned either way."""
     buf = io.BytesIO()
     with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
         warnings.simplefilter("ignore")
         torch.onnx.export(module.eval(), args, buf, input_names=names_in, output_names=names_out,
                           opset_version=17, dynamo=False, do_constant_folding=True, dynamic_axes=dynamic_axes)
-    path.write_bytes(buf.getvalue())
+    if path is not None:
+        path.write_bytes(buf.getvalue())
+    return buf.getvalue()
 
 
-def export_onnx(encoder: FrozenEncoder, ensemble: Ensemble, directory, int8: bool = False) -> dict[str, Path]:
-    """Write local.onnx (and local_int8.onnx with int8=True) into `directory`."""
+def export_onnx(encoder: FrozenEncoder, ensemble: Ensemble, directory, int8: bool = False,
+                members: str = "batched") -> dict[str, Path]:
+    """Write local.onnx (and local_int8.onnx with int8=True) into `directory`. local.onnx runs the members
+    as `ensemble.local_members(members)` does (batched where the config allows); local_int8.onnx is
+    quantized from the member-by-member graph (MembersGraph), because ONNX Runtime's dynamic quantizer
+    only quantizes 2-D weight matrices, not stacked [K, in, out] ones."""
     c = ensemble.config
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
@@ -78,20 +84,37 @@ def export_onnx(encoder: FrozenEncoder, ensemble: Ensemble, directory, int8: boo
     if c.language_dim is not None:
         args.append(torch.zeros(1, c.language_dim))
         names.append("language")
-    graph = LocalGraph(encoder.module, MembersGraph(ensemble.graphs))
-    _export(graph, tuple(args), names, ["chunks", "embeddings"], paths["local"])
+    module, _ = ensemble.local_members(members)
+    _export(LocalGraph(encoder.module, module), tuple(args), names, ["chunks", "embeddings"], paths["local"])
     if int8:
+        import onnx
         from onnxruntime.quantization import QuantType, quantize_dynamic
 
         paths["local_int8"] = out / "local_int8.onnx"
+        per_member = onnx.load_from_string(_export(LocalGraph(encoder.module, MembersGraph(ensemble.graphs)),
+                                                   tuple(args), names, ["chunks", "embeddings"], None))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            quantize_dynamic(str(paths["local"]), str(paths["local_int8"]), weight_type=QuantType.QInt8,
+            quantize_dynamic(per_member, str(paths["local_int8"]), weight_type=QuantType.QInt8,
                              op_types_to_quantize=["MatMul", "Gemm"])  # predictors only: Lite0 is all Conv
     return paths
 
 
-def _session(path: Path, threads: int):
+def onnx_providers(device: str) -> list:
+    """ONNX Runtime execution providers for a resolved device name ("cpu" or "cuda[:N]")."""
+    if device == "cpu":
+        return ["CPUExecutionProvider"]
+    index = int(device.split(":")[1]) if ":" in device else 0
+    return [("CUDAExecutionProvider", {"device_id": index}), "CPUExecutionProvider"]
+
+
+def onnx_has_cuda() -> bool:
+    import onnxruntime as ort
+
+    return "CUDAExecutionProvider" in ort.get_available_providers()
+
+
+def _session(path: Path, threads: int, device: str = "cpu"):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -100,7 +123,7 @@ def _session(path: Path, threads: int):
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(path), sess_options=opts, providers=onnx_providers(device))
 
 
 class OnnxEncoder:
@@ -126,28 +149,56 @@ class OnnxEncoder:
 
 
 class LocalPredictor:
-    """`predict(images, state, history, task_index)` -> (chunk float32 [H, Da], embeddings float32 [K, 256]).
+    """`predict(images, state, history, task_index)` -> (chunk float32 [H, Da], embeddings float32
+    [K, fusion_dim]).
 
     `images`: list of V uint8 [h, w, 3] views in the training order; `state`: [Dp]; `history`: the last H
-    executed actions [H, Da]; embeddings row k is member k's unit-norm fusion vector (App. D risk)."""
+    executed actions [H, Da]; embeddings row k is member k's unit-norm fusion vector (App. D risk).
+    `members`: "batched" (StackedMembers) or "per-member" (MembersGraph); `self.members` is the path the
+    float32 graph runs ("per-member" where the config cannot be stacked, `self.fallback` says why;
+    onnx-int8 always runs its quantized per-member graph). `device`: "auto" (CUDA when available, see
+    the module doc), "cpu" or "cuda[:N]"; `self.device` is the device the call runs on."""
 
     def __init__(self, encoder: FrozenEncoder, predictor, backend: str = "torch", threads: int = 2,
-                 onnx_dir=None, **ensemble_kwargs):
+                 onnx_dir=None, device: str = "auto", members: str = "batched", **ensemble_kwargs):
         if backend not in BACKENDS:
             raise FastPathError(f"backend {backend!r}: expected one of {BACKENDS}")
+        if members not in MEMBER_PATHS:
+            raise FastPathError(f"members {members!r}: expected one of {MEMBER_PATHS}")
+        try:
+            resolved = resolve_device(device)
+        except DeviceError as exc:
+            raise FastPathError(str(exc)) from None
+        if resolved != "cpu" and backend != "torch":
+            explicit = str(device).strip().lower() != "auto"
+            if backend == "onnx-int8" or not onnx_has_cuda():
+                if explicit:
+                    why = "is CPU only" if backend == "onnx-int8" else "needs onnxruntime's CUDAExecutionProvider"
+                    raise FastPathError(f"backend {backend!r} on device {device!r}: {backend} {why}")
+                resolved = "cpu"
         self.ensemble = predictor if isinstance(predictor, Ensemble) else Ensemble(predictor, **ensemble_kwargs)
         c = self.ensemble.config
         if encoder.feature_dim != c.feature_dim or encoder.grid != c.grid:
             raise FastPathError(f"feature width mismatch: encoder {encoder.name} gives {encoder.feature_dim} x "
                                 f"{encoder.grid}^2, the predictor expects {c.feature_dim} x {c.grid}^2")
-        self.encoder, self.backend, self.threads = encoder, backend, int(threads)
-        self.graph = LocalGraph(encoder.module, MembersGraph(self.ensemble.graphs)).eval()
+        self.encoder, self.backend, self.threads, self.device = encoder, backend, int(threads), resolved
+        module, self.members = self.ensemble.local_members(members)
+        self.fallback = self.ensemble.unstackable if members == "batched" and self.members != members else None
+        if resolved == "cpu" or backend != "torch":
+            self.graph = LocalGraph(encoder.module, module).eval()
+        else:  # own copies on the GPU: the encoder and the ensemble stay usable on the CPU
+            if isinstance(module, StackedMembers):
+                module = StackedMembers(self.ensemble.graphs)
+            else:
+                module = copy.deepcopy(module)
+            self.graph = LocalGraph(copy.deepcopy(encoder.module), module).eval().to(resolved)
         self.session = None
         if backend != "torch":
             if onnx_dir is None:
                 raise FastPathError(f"backend {backend!r} needs onnx_dir (a directory to write the exported graph)")
-            paths = export_onnx(encoder, self.ensemble, onnx_dir, int8=backend == "onnx-int8")
-            self.session = _session(paths["local_int8" if backend == "onnx-int8" else "local"], self.threads)
+            paths = export_onnx(encoder, self.ensemble, onnx_dir, int8=backend == "onnx-int8", members=members)
+            self.session = _session(paths["local_int8" if backend == "onnx-int8" else "local"], self.threads,
+                                    resolved)
 
     def _pixels(self, images) -> np.ndarray:
         arr = check_images(images, "images")
@@ -180,8 +231,9 @@ class LocalPredictor:
             if torch.get_num_threads() != self.threads:
                 torch.set_num_threads(self.threads)
             with torch.inference_mode():
-                args = [torch.from_numpy(x) for x in (pixels, proprio, hist, task)]
-                chunks, embs = (t.numpy() for t in self.graph(*args, None if lang is None else torch.from_numpy(lang)))
+                args = [torch.from_numpy(x).to(self.device) for x in (pixels, proprio, hist, task)]
+                lang_t = None if lang is None else torch.from_numpy(lang).to(self.device)
+                chunks, embs = (t.cpu().numpy() for t in self.graph(*args, lang_t))
         e = self.ensemble
         chunk = combine_chunks(chunks[:, 0], e.low, e.high, e.gripper_dims, e.binarize, e.rotation_dims,
                                e.rotation_seq, e.gripper_bounds)
@@ -198,4 +250,4 @@ class LocalPredictor:
 
 
 __all__ = ["LocalPredictor", "OnnxEncoder", "export_onnx", "FastPathError", "ONNX_TOLERANCE", "INT8_TOLERANCE",
-           "EnsembleError"]
+           "EnsembleError", "MembersGraph", "StackedMembers", "onnx_providers"]

@@ -2,7 +2,9 @@
 
 Smooth-L1 (beta 1) on training-set-standardized actions; AdamW (lr 6e-4, weight decay 0.05 on all
 parameters); batch 96; linear warmup then cosine decay per step (8 warmup epochs of 120 in the paper,
-proportional here); bf16 autocast only on CUDA (FP32 on CPU: bf16 is ~9x slower there, FACTS.md);
+proportional here); device "auto" trains on CUDA when available (bf16 autocast, as the paper) and
+otherwise on the CPU in FP32 (bf16 is ~9x slower there, FACTS.md); the device used is recorded in the
+member's train_config ("cpu" on a CPU-only machine, so those checkpoints keep their bytes);
 checkpoint selection by validation macro-task standardized RMSE, without refitting.
 """
 from __future__ import annotations
@@ -16,12 +18,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ulap.predictor.device import DeviceError, resolve_device
 from ulap.predictor.model import ULAP, ULAPConfig
 from ulap.training.checkpoint import CURVE_COLUMNS, TrainedMember, TrainingError
 from ulap.training.dataset import Examples, NormStats, Partition, compute_stats
 
 __all__ = ["CURVE_COLUMNS", "TrainConfig", "TrainingError", "check_examples", "lr_at", "masked_smooth_l1",
-           "train_member"]
+           "resolve_device", "train_member"]
 
 
 @dataclass(frozen=True)
@@ -34,7 +37,7 @@ class TrainConfig:
     beta: float = 1.0                    # Smooth-L1 beta
     seed: int = 0
     threads: int = 2
-    device: str = "cpu"
+    device: str = "auto"                 # "auto": CUDA when torch.cuda.is_available(), else CPU; or "cpu" / "cuda[:N]"
     eval_batch: int = 256
 
     def resolved_warmup(self) -> float:
@@ -121,9 +124,10 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
     stats = compute_stats(examples, partition.train)      # training partition only (App. B)
     train_rows, val_rows = examples.rows(partition.train), examples.rows(partition.val)
     train, val = _standardize(examples, train_rows, stats), _standardize(examples, val_rows, stats)
-    device = tc.device
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise TrainingError(f"device {device!r} requested but CUDA is not available")
+    try:
+        device = resolve_device(tc.device)
+    except DeviceError as exc:
+        raise TrainingError(str(exc)) from None
     use_bf16 = device.startswith("cuda")                   # bf16 autocast only on CUDA (FACTS.md)
     steps_per_epoch = math.ceil(len(train_rows) / tc.batch_size)
     total_steps = steps_per_epoch * tc.epochs
@@ -181,4 +185,4 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
         best_epoch = tc.epochs
         best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     return TrainedMember(config=c, stats=stats, state_dict=best_state, curves=curves, selected_epoch=best_epoch,
-                         partition=partition, train_config=asdict(tc))
+                         partition=partition, train_config={**asdict(tc), "device": device})  # the device used

@@ -1,0 +1,28 @@
+"""Device names for training and the local path: `auto` (CUDA when torch.cuda.is_available(), else the
+CPU), `cpu`, or `cuda[:N]` (an error where CUDA is unavailable)."""
+from __future__ import annotations
+
+import torch
+
+DEVICES = ("auto", "cpu", "cuda[:N]")
+
+
+class DeviceError(ValueError):
+    """An unknown or unavailable device (one line)."""
+
+
+def resolve_device(device: str = "auto") -> str:
+    """"auto" -> "cuda" when torch.cuda.is_available(), else "cpu"; "cpu" and "cuda[:N]" pass through,
+    the latter only when CUDA is available (and N names a visible device)."""
+    name = str(device).strip().lower()
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return "cpu"
+    if name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit()):
+        if not torch.cuda.is_available():
+            raise DeviceError(f"device {device!r} requested but CUDA is not available")
+        if ":" in name and int(name[5:]) >= torch.cuda.device_count():
+            raise DeviceError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) visible")
+        return name
+    raise DeviceError(f"device {device!r}: expected 'auto', 'cpu' or 'cuda[:N]'")
