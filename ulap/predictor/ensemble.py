@@ -126,7 +126,8 @@ def combine_chunks(chunks: np.ndarray, low, high, gripper_dims=(-1,), binarize: 
 
 
 class Ensemble:
-    """K predictors sharing one feature computation; `predict` -> (actions [B, H, Da], embeddings [K, B, fusion_dim])."""
+    """K predictors sharing one feature computation; `predict` -> (actions [B, H, Da], embeddings
+    [K, B, fusion_dim])."""
 
     def __init__(self, members, action_low=None, action_high=None, gripper_dims=(-1,), binarize: bool = True,
                  rotation_dims=None, rotation_seq: str = "xyz", layout=None, absolute_rotation: bool = False):

@@ -29,8 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ulap.predictor.encoders import FrozenEncoder, check_images, resize_batch
 from ulap.predictor.device import DeviceError, resolve_device
+from ulap.predictor.encoders import FrozenEncoder, check_images, resize_batch
 from ulap.predictor.ensemble import MEMBER_PATHS, Ensemble, EnsembleError, MembersGraph, combine_chunks
 from ulap.predictor.stacked import StackedMembers
 
