@@ -2,9 +2,15 @@
 over the simulator), where an episode's time goes (simulation, rendering, VLA, local path, other),
 and episodes/min with 1 and 2 local worker processes and with Ray (local cluster), in one run.
 
-Uses an untrained 2-member ULAP (timing does not depend on the weights) on the `lift` task."""
+Uses an untrained 2-member ULAP (timing does not depend on the weights) on the `lift` task.
+
+    .venv/bin/python bench/bench_eval.py [--episodes 4] [--counts 12,24] [--executors local:1,local:2,ray:2]
+
+Defaults are the full run; smaller `--episodes` / `--counts` give a quicker, noisier one (the executor
+table's last count is the steady-state one episodes/min is computed from)."""
 from __future__ import annotations
 
+import argparse
 import statistics
 import sys
 import tempfile
@@ -46,7 +52,19 @@ def items(train_dir: str, cond: dict, n: int, base: int = 0) -> list[dict]:
             for r in recs]
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=4, help="episodes per condition in the breakdown table")
+    ap.add_argument("--counts", default="12,24", help="episode counts of the steady-state executor calls")
+    ap.add_argument("--executors", default="local:1,local:2,ray:2", help="KIND:WORKERS, comma separated")
+    args = ap.parse_args(argv)
+    try:
+        counts = [int(n) for n in args.counts.split(",")]
+        executors = [(kind, int(w)) for kind, w in (e.split(":") for e in args.executors.split(","))]
+    except ValueError:
+        ap.error(f"--counts {args.counts!r} / --executors {args.executors!r}: expected e.g. 12,24 / local:1,ray:2")
+    if args.episodes < 1 or min(counts) < 1 or min(w for _, w in executors) < 1:
+        ap.error("--episodes, --counts and the worker counts must be positive")
     from pipeline.executors import Executor
     from ulap.analysis.timing import PARTS, time_breakdown
     from ulap.control.conditions import Condition
@@ -62,7 +80,7 @@ def main() -> int:
         print("|---|---|---|---|---|---|---|---|---|")
         for name, c in conds.items():
             times, steps, timing = [], [], []
-            for it in items(train_dir, c.to_dict(), 4):
+            for it in items(train_dir, c.to_dict(), args.episodes):
                 t0 = time.perf_counter()
                 res = evaluate_episode(it)
                 times.append(time.perf_counter() - t0)
@@ -75,25 +93,32 @@ def main() -> int:
         # one executor per setting, kept warm across its map calls (as in a pipeline run): the first
         # call pays worker start-up (imports, simulator, ONNX export), the next two are steady state at
         # two episode counts (cost per episode should not depend on the count)
-        print("\n| executor | first call (2/worker) s | 12 episodes s | 24 episodes s | s / episode (24) | episodes/min |")
-        print("|---|---|---|---|---|---|")
+        last = counts[-1]
+        print(f"\n| executor | first call (2/worker) s | {' | '.join(f'{n} episodes s' for n in counts)} | "
+              f"s / episode ({last}) | episodes/min |")
+        print("|---|---|" + "---|" * len(counts) + "---|---|")
         per_min = {}
-        for kind, workers in (("local", 1), ("local", 2), ("ray", 2)):
+        for kind, workers in executors:
             ex = Executor(kind, workers)
             try:
-                t = {}
-                for n, base in ((2 * workers, 10), (12, 20), (24, 40)):
+                calls, base = [(2 * workers, 10)], 20     # (episodes, first initial state) per call
+                for n in counts:
+                    calls.append((n, base))
+                    base += max(n, 20)
+                t = []
+                for n, base in calls:
                     batch = items(train_dir, conds["rho 0.5"].to_dict(), n, base=base)
                     t0 = time.perf_counter()
                     ex.map(evaluate_episode, batch, desc=f"bench {kind} x{workers}")
-                    t[n] = time.perf_counter() - t0
+                    t.append(time.perf_counter() - t0)
             finally:
                 ex.close()
             label = f"{kind} x{workers}"
-            per_min[label] = 24 / t[24] * 60
-            print(f"| {label} | {t[2 * workers]:.1f} | {t[12]:.1f} | {t[24]:.1f} | {t[24] / 24:.3f} | {per_min[label]:.1f} |")
-        base = per_min["local x1"]
-        print("\nthroughput vs 1 local worker: " + ", ".join(f"{k} {v / base:.2f}x" for k, v in per_min.items()))
+            per_min[label] = last / t[-1] * 60
+            print(f"| {label} | {t[0]:.1f} | {' | '.join(f'{x:.1f}' for x in t[1:])} | "
+                  f"{t[-1] / last:.3f} | {per_min[label]:.1f} |")
+        first = next(iter(per_min))
+        print(f"\nthroughput vs {first}: " + ", ".join(f"{k} {v / per_min[first]:.2f}x" for k, v in per_min.items()))
     return 0
 
 

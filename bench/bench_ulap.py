@@ -99,7 +99,8 @@ def gemm_peak(threads: int) -> float:
     return 2 * 116 * 192 * 768 / float(np.min(ts)) / 1e9
 
 
-def breakdown(encoder, members, config, threads: int, repeats: int, tmp: Path) -> dict:
+def breakdown(encoder, members, config, threads: int, repeats: int, tmp: Path, rounds: int = 10,
+              warmup: int = 5) -> dict:
     """Encoder alone and the K members alone (batched, and one after another: `members_per_member_k*`),
     each an ONNX Runtime session (as in local.onnx), timed side by side; FLOPs of each
     (torch.utils.flop_counter: matmul/conv FLOPs)."""
@@ -123,7 +124,7 @@ def breakdown(encoder, members, config, threads: int, repeats: int, tmp: Path) -
             _export(MembersGraph(ens.graphs), targs, list(feed), ["chunks", "embeddings"], tmp / f"members{k}_pm.onnx")
             sess = _session(tmp / f"members{k}_pm.onnx", threads)
             calls[f"members_per_member_k{k}"] = lambda s=sess: s.run(None, feed)
-    lat = latency(calls, repeats)
+    lat = latency(calls, repeats, rounds, warmup)
     enc_flops = flops(encoder.module, torch.from_numpy(pixels))
     out = {"onnx_ms_p50": {k: v["p50_ms"] for k, v in lat.items()},
            "onnx_ms_p10": {k: v["p10_ms"] for k, v in lat.items()},
@@ -133,7 +134,8 @@ def breakdown(encoder, members, config, threads: int, repeats: int, tmp: Path) -
     return out
 
 
-def cpu_work(encoder, members, config, threads: int, repeats: int, tmp: Path) -> dict:
+def cpu_work(encoder, members, config, threads: int, repeats: int, tmp: Path, rounds: int = 10,
+             warmup: int = 5) -> dict:
     """Process CPU time per call of the whole local graph (encoder + K members), ONNX Runtime with
     idle spinning off so that only work is counted: far less disturbed by other load than wall time.
     Batched (StackedMembers) and per-member (MembersGraph) graphs, side by side."""
@@ -155,13 +157,12 @@ def cpu_work(encoder, members, config, threads: int, repeats: int, tmp: Path) ->
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
             sessions[f"{kind}_k{k}"] = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     cpu = {name: [] for name in sessions}
-    rounds = 10
     for _ in range(rounds):
         for name, sess in sessions.items():
-            for i in range(5 + max(1, repeats // rounds)):
+            for i in range(warmup + max(1, repeats // rounds)):
                 c0 = time.process_time()
                 sess.run(None, feed)
-                if i >= 5:
+                if i >= warmup:
                     cpu[name].append(time.process_time() - c0)
     ms = {name: round(float(np.median(v)) * 1e3, 2) for name, v in cpu.items()}
     return {"cpu_ms_p50": ms, "cpu_ratio": {kind: {f"k{k}": round(ms[f"{kind}_k{k}"] / ms[f"{kind}_k1"], 3)
@@ -208,7 +209,9 @@ def training_throughput(config, threads: int, n: int = 384, epochs: int = 2) -> 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=100, help="timed calls per path")
+    ap.add_argument("--rounds", type=int, default=10, help="blocks the timed calls are split into, paths interleaved")
+    ap.add_argument("--warmup", type=int, default=5, help="untimed calls before each block")
     ap.add_argument("--preset", default="embedded-default")
     ap.add_argument("--backends", default="torch,onnx,onnx-int8")
     ap.add_argument("--device", default="cpu", help="local-path device: cpu (default), cuda or auto")
@@ -239,7 +242,8 @@ def main(argv=None) -> int:
                         encoder, members[:k], backend, args.threads, onnx_dir=Path(tmp) / f"{backend}_k{k}_pm",
                         device=device, members="per-member")
         log(f"latency: {args.repeats} calls per path, {len(predictors)} paths")
-        lat = latency({name: (lambda lp=lp: lp.predict(*obs)) for name, lp in predictors.items()}, args.repeats)
+        lat = latency({name: (lambda lp=lp: lp.predict(*obs)) for name, lp in predictors.items()}, args.repeats,
+                      args.rounds, args.warmup)
         ref = {k: Ensemble(members[:k], binarize=False) for k in KS}
         feats = encoder.encode(np.stack(obs[0]))[None]
         diffs = {}
@@ -247,8 +251,8 @@ def main(argv=None) -> int:
             k = len(lp.ensemble)
             want = ref[k].combine(ref[k].member_chunks(feats, obs[1][None], obs[2][None], np.array([obs[3]]))[0])[0]
             diffs[name] = float(np.max(np.abs(lp.continuous(*obs) - want)))
-        result = {"threads": args.threads, "preset": args.preset, "image_size": 224, "views": config.num_views,
-                  "device": device, "latency": lat, "max_abs_diff_vs_member_by_member_torch": diffs}
+        result = {"threads": args.threads, "repeats": args.repeats, "rounds": args.rounds, "warmup": args.warmup,
+                  "preset": args.preset, "image_size": 224, "views": config.num_views, "device": device, "latency": lat, "max_abs_diff_vs_member_by_member_torch": diffs}
         ratios = {}
         for name in [n for n in predictors if n.endswith("_k1")]:
             base = name[:-3]
@@ -262,11 +266,12 @@ def main(argv=None) -> int:
                     lat[f"{backend}_k1"]["p50_ms"] <= lat[f"{backend}_per_member_k1"]["p50_ms"]
         if device == "cpu":
             log("breakdown: encoder alone vs members alone (ONNX Runtime), FLOPs")
-            b = breakdown(encoder, members, config, args.threads, args.repeats, Path(tmp))
+            b = breakdown(encoder, members, config, args.threads, args.repeats, Path(tmp), args.rounds, args.warmup)
             peak = gemm_peak(args.threads)
             b["torch_gemm_peak_gflop_per_s"] = round(peak, 1)
             b["ratio_bounds"] = ratio_bounds(b, peak)
-            b["cpu_work"] = cpu_work(encoder, members, config, args.threads, args.repeats, Path(tmp))
+            b["cpu_work"] = cpu_work(encoder, members, config, args.threads, args.repeats, Path(tmp), args.rounds,
+                                     args.warmup)
             result["breakdown"] = b
         log("encode-stage throughput (batch 8)")
         fast_encoder = OnnxEncoder(encoder, Path(tmp) / "enc", args.threads, batch=8)
