@@ -1,7 +1,7 @@
 """The vla-ulap DAG: which stages exist, what they depend on, which manifest keys they read.
 
-collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus replay, plan and
-claims (see README), and `variants`, which gathers `evaluate` of the base manifest and of every
+collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus act (the ACT
+baseline, encode -> act -> evaluate / costs), replay, plan and claims (see README), and `variants`, which gathers `evaluate` of the base manifest and of every
 `[variants.NAME]` (paper App. "Ablation studies"; the engine runs each variant as instances
 `stage:NAME`, sharing every artifact whose key the variant leaves unchanged). Stage modules are thin: read inputs, call `ulap`, write outputs and checks.
 Each stage declares the dotted manifest keys it reads; only those enter its key (a change to
@@ -92,7 +92,10 @@ STAGES = [
     Stage("train", "stages.train:run", deps=("encode",),
           params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride") + ENCODER + ("train",),
           description="ULAP ensemble members + embedding-risk bank"),
-    Stage("evaluate", "stages.evaluate:run", deps=("train", "audit", "encode"),
+    Stage("act", "stages.act:run", deps=("encode",),
+          params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride", "train.split_seed", "act"),
+          description="ACT baseline (CVAE, LeRobot's architecture) on the frozen features, ULAP's split"),
+    Stage("evaluate", "stages.evaluate:run", deps=("train", "audit", "encode", "act"),
           params=BENCH + ("initial_states.eval_count", "collect.policy") + ENCODER + ("encode.backend", "evaluate"),
           data_paths=encoder_weights,
           description="closed-loop grids, latency-aware runs, longer chunks, SP-VLA/RT-Cache, paired statistics"),
@@ -101,7 +104,7 @@ STAGES = [
           description="offline adaptive-scheduler comparison vs fixed, with the oracle bound"),
     Stage("plan", "stages.plan:run", deps=("evaluate",), params=("plan",),
           description="fleet planner: local fraction per task under a server budget (LP)"),
-    Stage("costs", "stages.costs:run", deps=("evaluate", "train", "audit"),
+    Stage("costs", "stages.costs:run", deps=("evaluate", "train", "audit", "act"),
           params=("benchmark.camera_size", "benchmark.chunk_length", "collect.policy", "evaluate.backend",
                   "evaluate.threads", "costs") + ENCODER, data_paths=encoder_weights,
           description="time/energy per successful episode; this machine's latencies measured (volatile)"),

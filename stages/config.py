@@ -268,8 +268,9 @@ class Costs(Section):
     table: DataPath = "ulap/analysis/device_costs.toml"   # device cost profiles (relative to the project)
     profiles: list[str] = Field(default_factory=lambda: ["paper_groot_a6000_jetson", "this_machine"])
     # prior-method comparison (paper Fig. jepa-spvla): local path -> profile pricing it (one shared VLA)
-    comparison_profiles: dict[Literal["ulap", "sp_vla", "rt_cache"], str] = Field(
-        default_factory=lambda: {"ulap": "paper_jepa_a6000_ulap", "sp_vla": "paper_jepa_a6000_spvla"})
+    comparison_profiles: dict[Literal["ulap", "act", "sp_vla", "rt_cache"], str] = Field(
+        default_factory=lambda: {"ulap": "paper_jepa_a6000_ulap", "act": "paper_jepa_a6000_act",
+                                 "sp_vla": "paper_jepa_a6000_spvla"})
     warmup_calls: int = Field(5, ge=0)
     blocks: int = Field(5, ge=1)
     calls_per_block: int = Field(10, ge=1)
@@ -281,6 +282,22 @@ class Claims(Section):
 
 class Report(Section):
     title: str = "VLA-ULAP on the embedded robosuite benchmark"
+
+
+class Act(Section):
+    """The ACT baseline (paper §4.2, App. B "ACT, SP-VLA, and RT-Cache comparison"; ulap/baselines/act): trained
+    by the `act` stage on the encode stage's frozen features with ULAP's split (train.split_seed), used by
+    evaluate's `act_rho<r>` baselines. Disabled: the stage writes an empty artifact."""
+    enabled: bool = False
+    size: Literal["reduced", "paper"] = "reduced"       # paper: width 512, LeRobot's layer counts (51.6M with ResNet18)
+    epochs: int = Field(120, ge=1)                      # paper: ULAP's 120-epoch budget
+    batch_size: int = Field(8, ge=1)                    # LeRobot's default
+    lr: float = Field(1e-5, gt=0)                       # LeRobot's ACT preset (AdamW)
+    weight_decay: float = Field(1e-4, ge=0)
+    kl_weight: float = Field(10.0, ge=0)                # paper / LeRobot: beta = 10
+    seed: int = 0
+    threads: int = Field(2, ge=1)
+    max_train_examples: int = Field(0, ge=0)            # 0 = all; a seeded subset caps CPU time
 
 
 class ManifestSchema(Section):
@@ -297,6 +314,7 @@ class ManifestSchema(Section):
     costs: Costs = Costs()
     claims: Claims = Claims()
     report: Report = Report()
+    act: Act = Act()
 
     @model_validator(mode="after")
     def _cross(self):
@@ -313,6 +331,9 @@ class ManifestSchema(Section):
         if lat is not None and not lat.delay_steps < lat.exec_horizon <= self.benchmark.chunk_length:
             raise ValueError(f"evaluate.latency: expected delay_steps < exec_horizon <= benchmark.chunk_length "
                              f"({self.benchmark.chunk_length}), got {lat.delay_steps} and {lat.exec_horizon}")
+        acts = [b for b in self.evaluate.baselines if b.startswith("act_rho")]
+        if acts and not self.act.enabled:
+            raise ValueError(f"evaluate.baselines: {acts[0]} needs the ACT baseline trained (set act.enabled = true)")
         for t in self.evaluate.tasks:
             if t in self.benchmark.exec_horizon:
                 raise ValueError(f"evaluate.tasks: '{t}' has a benchmark.exec_horizon override; the grid executes "

@@ -3,14 +3,21 @@ for the paper's device profiles and this machine's measured ones (paper App. B, 
 Each row's local path is priced with the device of its member count (single vs ensemble, Table
 tab:jetson-single-ensemble; this machine: the 1-member and K-member measurements), and N_L includes the
 risk-aware scheduler's ULAP passes at VLA decisions (`risk_evals`, App. D); see ulap.analysis.costs.
-SP-VLA / RT-Cache conditions have their own local path, so the `profiles` (ULAP local devices) skip them;
-comparison_costs.csv prices every local path with its own profile (paper Fig. jepa-spvla)."""
+ACT / SP-VLA / RT-Cache conditions have their own local path, so the `profiles` (ULAP local devices) skip them;
+comparison_costs.csv prices every local path with its own profile (paper Fig. jepa-spvla), and with act.enabled
+ACT's local path is measured here too (measured.json 'act'; costs_measured.csv profile this_machine_act)."""
 from __future__ import annotations
 
 import json
 
 from ulap.analysis.comparison_costs import OWN_LOCAL_PATH, comparison_cost_rows
-from ulap.analysis.costs import cost_rows, load_cost_table, measured_profile, unpriced_conditions
+from ulap.analysis.costs import (
+    cost_rows,
+    load_cost_table,
+    measured_act_profile,
+    measured_profile,
+    unpriced_conditions,
+)
 from ulap.io.tables import COMPARISON_COSTS, COSTS, EPISODES
 from ulap.jobs.profile import measure
 
@@ -24,7 +31,13 @@ def run(ctx):
     init = json.loads(ctx.input("audit").file("eval_states.json").read_text())[0]
     bench, ev = ctx.params["benchmark"], ctx.params["evaluate"]
     members = sorted({1, info["members"]})   # the single predictor and the K-member ensemble
-    measured = measure({"init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+    act = ctx.input("act")
+    act_on = bool(json.loads(act.file("act.json").read_text()).get("enabled"))
+    enc = ctx.params["encode"]
+    act_item = ({"act_dir": str(act.path), "encoder": {"name": enc["encoder"], "grid": enc["grid"],
+                                                       "backend": enc["backend"], "theia_path": enc["theia_path"]}}
+                if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
+    measured = measure({**act_item,"init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
                         "policy": ctx.params["collect"]["policy"], "train_dir": str(ctx.input("train").path),
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
                         "task_index": info["tasks"].index(init["task"]),
@@ -47,9 +60,12 @@ def run(ctx):
         if skipped:
             ctx.log(f"costs: profile {name} has no local-path figure for {', '.join(skipped)} (left out)")
     # wall-clock measurements (this machine) are volatile outputs: the paper-profile tables stay reproducible
-    MEASURED = "this_machine"
-    COSTS.write(ctx.out / "costs.csv", [r for r in out if r["profile"] != MEASURED])
-    COSTS.write(ctx.out / "costs_measured.csv", [r for r in out if r["profile"] == MEASURED])
+    MEASURED, MEASURED_ACT = "this_machine", "this_machine_act"
+    if "act" in measured and any(r["family"] == "act" for r in all_rows):
+        used["this_machine_act"] = prof = measured_act_profile(measured)
+        out += cost_rows([r for r in all_rows if r["family"] in ("vla_only", "act")], prof)
+    COSTS.write(ctx.out / "costs.csv", [r for r in out if r["profile"] not in (MEASURED, MEASURED_ACT)])
+    COSTS.write(ctx.out / "costs_measured.csv", [r for r in out if r["profile"] in (MEASURED, MEASURED_ACT)])
     ctx.mark_volatile("costs_measured.csv")
     ctx.mark_volatile("measured.json")
     comparison = {}

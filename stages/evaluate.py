@@ -1,5 +1,5 @@
 """`evaluate` stage: closed-loop grids (VLA-only vs VLA-ULAP over local fractions), latency-aware
-runs, the longer-chunk baseline, the SP-VLA / RT-Cache baselines (paper §4.2), paired statistics and
+runs, the longer-chunk baseline, the ACT / SP-VLA / RT-Cache baselines (paper §4.2), paired statistics and
 the consistency checks of the per-episode rows."""
 from __future__ import annotations
 
@@ -65,6 +65,17 @@ def sp_vla_calibration(ctx, info: dict, tasks: list[str], records: list[dict]) -
     return cal
 
 
+def act_checkpoint(ctx, info: dict) -> str:
+    """The act stage's checkpoint directory (paper App. B: ACT trained on ULAP's corpus and episode split)."""
+    art = ctx.input("act")
+    meta = json.loads(art.file("act.json").read_text())
+    ctx.require("ACT baseline trained", bool(meta.get("enabled")),
+                "evaluate.baselines lists ACT conditions but the act artifact is empty (act.enabled = false)")
+    ctx.check("ACT episode split = ULAP member 0's", info["partitions"][0], meta["partition"])
+    ctx.check("ACT tasks = ULAP's", info["tasks"], meta["tasks"])
+    return str(art.path)
+
+
 def run(ctx):
     info = json.loads(ctx.input("train").file("train.json").read_text())
     records = json.loads(ctx.input("audit").file("eval_states.json").read_text())
@@ -76,7 +87,8 @@ def run(ctx):
                                                  str(ctx.input("train").path), memory, calibration,
                                                  benchmark=p["benchmark"]["name"],
                                                  disturbances=(dict(p["benchmark"]["disturbances"])
-                                                               if p["benchmark"]["disturbances"] else None))
+                                                               if p["benchmark"]["disturbances"] else None),
+                                                 act_dir=lambda: act_checkpoint(ctx, info))
     results = ctx.map(evaluate_episode, items, desc="episodes")
     rows = [r["row"] for r in results]
     for r in results:

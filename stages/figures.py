@@ -21,7 +21,7 @@ def run(ctx):
     out = ctx.out / "figures"
     made = {"frontier": build_frontier(summary, out, name="frontier")}
     overall = [r for r in summary if r["task"] == "ALL"]
-    if any(r["family"] in ("sp_vla", "rt_cache") for r in overall):  # paper §4.2, Fig. jepa-spvla
+    if any(r["family"] in ("act", "sp_vla", "rt_cache") for r in overall):  # paper §4.2, Fig. jepa-spvla
         made["baselines"] = build_baselines(overall, out)
     latency = LATENCY.read(ev.file("latency.csv"))
     if latency:

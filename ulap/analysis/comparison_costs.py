@@ -1,7 +1,8 @@
 """Costs of the prior-method comparison (paper App. B "Successful-episode inference costs", Fig.
 jepa-spvla): each local path priced with its own device profile, all sharing one VLA device.
 
-T_i = N_V t_V + N_L t_L as in `ulap.analysis.costs`; for SP-VLA, N_L counts extrapolated actions and t_L is the
+T_i = N_V t_V + N_L t_L as in `ulap.analysis.costs`; for ACT, N_L counts ACT queries priced with the paper's
+A6000 ACT figure (24.503 ms / 2.7668 J per query, App. B); for SP-VLA, N_L counts extrapolated actions and t_L is the
 paper's per-action cost (0.176 ms on the A6000, App. B); for standalone RT-Cache N_V = 0 (the paper
 prints no per-retrieval cost: "local costs are task- and chunk-specific"). ULAP rows are priced with the
 device of their member count (`CostProfile.local_for`): the paper's A6000 ULAP figure is the single
@@ -13,10 +14,10 @@ from typing import Iterable, Mapping
 
 from ulap.analysis.costs import CostProfile, CostTableError, cost_rows
 
-LOCAL_PATH = {"single": "ulap", "ensemble": "ulap", "risk": "ulap", "risk_ensemble": "ulap", "sp_vla": "sp_vla",
-              "rt_cache": "rt_cache"}
-LOCAL_UNIT = {"ulap": "call", "sp_vla": "action", "rt_cache": "call"}   # what one local invocation is
-OWN_LOCAL_PATH = ("sp_vla", "rt_cache")  # families whose local path is not ULAP
+LOCAL_PATH = {"single": "ulap", "ensemble": "ulap", "risk": "ulap", "risk_ensemble": "ulap", "act": "act",
+              "sp_vla": "sp_vla", "rt_cache": "rt_cache"}
+LOCAL_UNIT = {"ulap": "call", "act": "call", "sp_vla": "action", "rt_cache": "call"}   # one local invocation
+OWN_LOCAL_PATH = ("act", "sp_vla", "rt_cache")  # families whose local path is not ULAP
 
 
 def check_comparison_profiles(profiles: Mapping[str, CostProfile], where: str = "costs.comparison_profiles") -> None:
@@ -36,7 +37,7 @@ def check_comparison_profiles(profiles: Mapping[str, CostProfile], where: str = 
 
 
 def comparison_cost_rows(rows: Iterable[Mapping], profiles: Mapping[str, CostProfile]) -> list[dict]:
-    """COSTS_COLUMNS rows: per local path (ulap, sp_vla, rt_cache) with conditions in `rows`, the
+    """COSTS_COLUMNS rows: per local path (ulap, act, sp_vla, rt_cache) with conditions in `rows`, the
     VLA-only reference and that path's conditions priced with profiles[path]."""
     check_comparison_profiles(profiles)
     rows = list(rows)

@@ -144,6 +144,18 @@ def measured_profile(measured: Mapping, members: int) -> CostProfile:
                        DeviceCost("ulap_1_this_machine", mean("ulap_1"), source=source, members=1), source, ens)
 
 
+def measured_act_profile(measured: Mapping) -> CostProfile:
+    """This machine's ACT comparison profile ('this_machine_act'): measured.json's 'vla' with 'act' (ACT's local
+    path: the current views encoded, one z = 0 pass); mean seconds per call, no energy."""
+    for key in ("vla", "act"):
+        if key not in measured or "mean" not in measured[key]:
+            raise CostTableError(f"measured.json: missing '{key}' (expected keys vla and act)")
+    source = "measured in this stage (warm-up, then timed blocks)"
+    return CostProfile("this_machine_act", DeviceCost("base_policy_this_machine", float(measured["vla"]["mean"]),
+                                                      source=source),
+                       DeviceCost("act_this_machine", float(measured["act"]["mean"]), source=source), source)
+
+
 def episode_cost(vla_calls: float, local_calls: float, profile: CostProfile, members: int = 1,
                  risk_evals: float = 0) -> tuple[float, float | None]:
     """(T_i seconds, E_i joules or None) for one episode (App. B), the local path priced with the device of

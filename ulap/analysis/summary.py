@@ -25,14 +25,14 @@ SUMMARY_COLUMNS = SUMMARY.names
 COMPARE_COLUMNS = COMPARE.names
 LATENCY_COLUMNS = LATENCY.names
 LONGER_CHUNK_COLUMNS = LONGER_CHUNK.names
-FAMILIES = ["vla_only", "single", "ensemble", "risk", "risk_ensemble", "sp_vla", "rt_cache", "longer_chunk",
+FAMILIES = ["vla_only", "single", "ensemble", "risk", "risk_ensemble", "act", "sp_vla", "rt_cache", "longer_chunk",
             "latency_vla_only", "latency_ulap"]
 CREDIT_FAMILIES = ("risk", "risk_ensemble")  # App. D credit scheduler: ULAP runs at every post-initial boundary
 BASELINE_FAMILIES = ("vla_only", "latency_vla_only")
 # scheduler that must reproduce each family's decision string; None = not replayable (own trigger rule)
 FAMILY_SCHEDULER = {"vla_only": "vla_only", "longer_chunk": "vla_only", "latency_vla_only": "vla_only",
                     "single": "fixed", "ensemble": "fixed", "latency_ulap": "fixed", "risk": "credit", "risk_ensemble": "credit",
-                    "sp_vla": None, "rt_cache": None}
+                    "act": "fixed", "sp_vla": None, "rt_cache": None}   # ACT: ULAP's fixed scheduler (App. B)
 ALL = "ALL"
 TOLERANCE = 1e-12
 _INTS = ("success", "steps", "vla_calls", "local_calls", "decisions", "infra_failure", "risk_evals")

@@ -1,4 +1,4 @@
-"""SP-VLA and RT-Cache as closed-loop `evaluate` conditions (paper §4.2, App. B "ACT, SP-VLA, and
+"""SP-VLA, RT-Cache and ACT as closed-loop `evaluate` conditions (paper §4.2, App. B "ACT, SP-VLA, and
 RT-Cache comparison"): condition names, the RT-Cache memory built from the encode/train artifacts,
 and the per-episode controller.
 
@@ -28,6 +28,7 @@ import numpy as np
 from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
+from ulap.baselines.act.conditions import ACT_BASELINES, act_condition, act_fraction
 from ulap.baselines.rt_cache import (
     CHUNK_LENGTHS,
     RTCache,
@@ -48,13 +49,16 @@ from ulap.io.observation import IMAGE
 
 SP_VLA_PREFIX, RT_CACHE_PREFIX = "sp_vla_", "rt_cache_L"
 BASELINES = tuple(f"{SP_VLA_PREFIX}{p}" for p in ("official", "x8", "x32")) + \
-    tuple(f"{RT_CACHE_PREFIX}{n}" for n in CHUNK_LENGTHS)
+    tuple(f"{RT_CACHE_PREFIX}{n}" for n in CHUNK_LENGTHS) + ACT_BASELINES   # ACT: any act_rho<r>, r in (0, 1]
 MEMORY_FILE, MEMORY_META = "memory.safetensors", "memory.json"
 PRIMARY_VIEW = 0  # features [F, V, C, g, g]: view 0 = primary (agent-view) camera (ulap.io.observation.VIEWS)
 
 
 def check_baseline(name: str) -> str:
-    """`name` if it is one of BASELINES, else a one-line ValueError with the closest match."""
+    """`name` if it is one of BASELINES or an ACT condition (act_rho<r>), else a one-line ValueError with the
+    closest match."""
+    if act_fraction(str(name)) is not None:
+        return name
     if name not in BASELINES:
         close = difflib.get_close_matches(str(name), BASELINES, n=1, cutoff=0.0)
         raise ValueError(f"evaluate.baselines: unknown baseline {name!r}; closest: {close[0]!r} "

@@ -18,6 +18,7 @@ from typing import Callable
 import torch
 from safetensors.numpy import load_file
 
+from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.baselines.conditions import baseline_conditions, load_memory, needs_calibration
 from ulap.control.conditions import (
     Condition,
@@ -76,6 +77,9 @@ def _resources(item: dict):
     def resource(name: str):
         if name == "sp_vla_calibration":
             return item.get("sp_vla_calibration")
+        if name == "act_policy" and item.get("act_dir"):   # the act stage's checkpoint (paper App. B)
+            return cached("act_policy", (item["act_dir"], item["threads"]),
+                          lambda: ACTPolicy(load_act(item["act_dir"]), item["threads"]))
         if name == "rt_cache_memory" and item.get("rt_cache_dir"):
             return cached("rt_cache_memory", item["rt_cache_dir"], lambda: load_memory(item["rt_cache_dir"]))
         if name == "frame_encoder" and item.get("encoder"):
@@ -138,11 +142,12 @@ def evaluate_episode(item: dict) -> dict:
 def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: int, info: dict,
                      records: list[dict], train_dir: str, rt_cache_memory: Callable[[], str],
                      sp_vla_calibration: Callable[[], dict] | None = None, *, benchmark: str | None = None,
-                     disturbances: dict | None = None):
+                     disturbances: dict | None = None, act_dir: Callable[[], str] | None = None):
     """One item per (condition, eval initial state), the first `recordings_per_condition` of each
     condition recorded; returns (items, tasks per condition, initial states per condition).
     `rt_cache_memory()` builds the RT-Cache memory and returns its directory, `sp_vla_calibration()` the
-    SP-VLA x8 / x32 calibration (paper App. B); each is called only if a condition needs it.
+    SP-VLA x8 / x32 calibration (paper App. B), `act_dir()` the ACT checkpoint's directory (the act stage);
+    each is called only if a condition needs it.
     `benchmark` / `disturbances` (ulap/sim/benchmark.py, ulap/sim/disturbances.py) go into every item
     when given; without them the worker takes the records' benchmark and no disturbances."""
     H, K = bench["chunk_length"], info["members"]
@@ -159,8 +164,13 @@ def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: 
         common["benchmark"] = benchmark
     if disturbances:
         common["disturbances"] = dict(disturbances)
+    if any(c.family == "act" for c, _, _ in plan):
+        if act_dir is None:
+            raise ValueError("evaluation_items: evaluate.baselines has ACT conditions, which need act_dir")
+        common["act_dir"] = act_dir()
     if any(c.family == "rt_cache" for c, _, _ in plan):
         common["rt_cache_dir"] = rt_cache_memory()
+    if any(c.family in ("rt_cache", "act") for c, _, _ in plan):   # both encode the current views
         common["encoder"] = {"name": enc["encoder"], "grid": enc["grid"], "backend": enc["backend"],
                              "theia_path": enc["theia_path"]}
     if any(needs_calibration(c) for c, _, _ in plan):

@@ -1,5 +1,5 @@
 """The report's "Baselines in the hybrid framework" table (paper §4.2, Fig. jepa-spvla): VLA-only,
-every SP-VLA / RT-Cache condition and the best VLA-ULAP ones, with success, retention, call reduction
+every ACT / SP-VLA / RT-Cache condition and the best VLA-ULAP ones, with success, retention, call reduction
 (summary.csv, task ALL) and the time per successful episode of the comparison cost profiles
 (comparison_costs.csv, ulap/analysis/comparison_costs.py). Speedup = VLA-only time / method time (the paper's
 "gain": VLA-only cost divided by method cost, mean over successful episodes).
@@ -13,6 +13,7 @@ from ulap.analysis.comparison_costs import LOCAL_PATH
 COLUMNS = ["condition", "family", "task", "selection", "episodes", "successes", "success_rate", "retention",
            "call_reduction", "profile", "time_per_success_s", "speedup"]
 ULAP_FAMILIES = ("single", "ensemble", "risk", "risk_ensemble")
+BASELINE_FAMILIES = ("act", "sp_vla", "rt_cache")   # prior methods, every setting listed (paper §4.2)
 RETENTION = 0.95   # paper: the green band, >= 95 % retention
 
 
@@ -42,11 +43,11 @@ def best_ulap(summary: list[Mapping], retention: float = RETENTION) -> list[tupl
 
 
 def baseline_table(summary_rows: Iterable[Mapping], comparison_cost_rows: Iterable[Mapping]) -> list[dict]:
-    """COLUMNS rows, task ALL: vla_only, best VLA-ULAP per family, then every sp_vla / rt_cache condition."""
+    """COLUMNS rows, task ALL: vla_only, best VLA-ULAP per family, then every act / sp_vla / rt_cache condition."""
     summary = [r for r in summary_rows if r["task"] == "ALL"]
     costs = list(comparison_cost_rows)
     picked = [(r, "reference") for r in summary if r["family"] == "vla_only"] + best_ulap(summary)
-    picked += [(r, "every setting") for r in summary if r["family"] in ("sp_vla", "rt_cache")]
+    picked += [(r, "every setting") for r in summary if r["family"] in BASELINE_FAMILIES]
     ref_time = None
     for c in costs:
         if c["family"] == "vla_only" and _num(c["time_per_success_s"]) is not None:

@@ -22,7 +22,7 @@ from ulap.io.tables import (
     REPLAY,
     SUMMARY,
 )
-from ulap.report.baselines_table import baseline_table
+from ulap.report.baselines_table import BASELINE_FAMILIES, baseline_table
 
 UPSTREAM = ("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures", "claims")
 
@@ -169,19 +169,21 @@ BASELINES = [("condition", "text"), ("task", "text"), ("selection", "text"), ("e
 
 
 def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
-    """Paper §4.2 / Fig. jepa-spvla: SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
-    if not any(r["family"] in ("sp_vla", "rt_cache") for r in summary):
+    """Paper §4.2 / Fig. jepa-spvla: ACT, SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
+    if not any(r["family"] in BASELINE_FAMILIES for r in summary):
         return []
     priced = (COMPARISON_COSTS.read(inp.file("costs", "comparison_costs.csv"))
               if inp.has("costs", "comparison_costs.csv") else [])
     rows = baseline_table(summary, priced)
     names = ", ".join(sorted({r["profile"] for r in rows if r["profile"]})) or "none"
     return [{"title": "Baselines in the hybrid framework (paper §4.2)",
-             "text": "SP-VLA: the VLA chunk executed exactly, then one ridge-extrapolated action per decision while "
+             "text": "ACT: a CVAE action-chunk policy (LeRobot's architecture on the frozen encoder's features, z = 0 "
+                     "at inference) replacing ULAP under the same fixed scheduler (local calls = ACT queries). "
+                     "SP-VLA: the VLA chunk executed exactly, then one ridge-extrapolated action per decision while "
                      "its gates allow (local calls = extrapolated actions). RT-Cache: standalone retrieval (no VLA "
                      "call), top-5 cosine neighbours among training-split teacher frames, mean of their following "
                      "chunks. Time per successful episode from the comparison cost profiles (" + names + "); "
                      "speedup = VLA-only time / method time. RT-Cache has no printed device cost in the paper.",
              "tables": [table("baselines", "Baselines in the hybrid framework", rows, BASELINES, [key["evaluate"], key["costs"]])],
-             "figures": fig(inp, "baselines", "SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
+             "figures": fig(inp, "baselines", "ACT, SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
                             "reduction (task ALL)", [key["figures"], key["evaluate"]])}]

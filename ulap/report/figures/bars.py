@@ -24,7 +24,7 @@ from .common import (
 SIGNAL_COLOURS = {"image_change": "#4C78A8", "action_change": "#F58518",
                   "embedding_risk": "#54A24B", "oracle": "#333333"}
 OTHER_COLOURS = ["#B279A2", "#9D755D", "#72B7B2", "#E45756", "#EECA3B"]
-SHORT = {"single": "single", "ensemble": "ensemble", "risk": "risk", "risk_ensemble": "ensemble risk"}
+SHORT = {"single": "single", "ensemble": "ensemble", "risk": "risk", "risk_ensemble": "ensemble risk", "act": "ACT"}
 
 
 def condition_label(family: str, condition: str, rho: float | None) -> str:

@@ -22,6 +22,7 @@ FAMILY_STYLE = {  # family: (legend label, colour, shape)
     "ensemble": ("VLA-ULAP ensemble", "#C2185B", "square"),
     "risk": ("VLA-ULAP risk-routed", "#1B9E9E", "diamond"),
     "risk_ensemble": ("VLA-ULAP ensemble risk-routed", "#0B5D5D", "diamond"),
+    "act": ("ACT", "#2E7D32", "cross"),
     "sp_vla": ("SP-VLA", "#6A51A3", "triangle-up"),
     "rt_cache": ("RT-Cache", "#8C6D31", "triangle-down"),
     "longer_chunk": ("VLA only, longer H", "#3B75AF", "cross"),
