@@ -68,11 +68,14 @@ def check_baseline(name: str) -> str:
 
 def baseline_conditions(names: Iterable[str], horizon: int) -> list[Condition]:
     """One Condition per name. SP-VLA: exec_horizon = H, the VLA chunk executed exactly (App. B: exact
-    chunks), each later step its own decision; RT-Cache: exec_horizon = the retrieved chunk length."""
+    chunks), each later step its own decision; RT-Cache: exec_horizon = the retrieved chunk length; ACT: the fixed
+    scheduler at rho, H actions per query (ulap.baselines.act.conditions)."""
     out = []
     for name in names:
         check_baseline(name)
-        if name.startswith(SP_VLA_PREFIX):
+        if act_fraction(name) is not None:
+            out.append(act_condition(name, horizon))
+        elif name.startswith(SP_VLA_PREFIX):
             preset(name[len(SP_VLA_PREFIX):])
             out.append(Condition(name, "sp_vla", "sp_vla", horizon))
         else:
