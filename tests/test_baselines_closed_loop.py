@@ -89,9 +89,10 @@ def test_run_episode_whole_chunk_errors():
 
 def test_conditions_and_names():
     conds = baseline_conditions(BASELINES, 16)
-    assert [c.family for c in conds] == ["sp_vla"] * 3 + ["rt_cache"] * 5
-    assert [c.exec_horizon for c in conds] == [16, 16, 16, 4, 6, 8, 12, 16]
-    assert all(c.members == 0 and c.rho == "" and c.delay_steps == 0 for c in conds)
+    assert [c.family for c in conds] == ["sp_vla"] * 3 + ["rt_cache"] * 5 + ["act"] * 5
+    assert [c.exec_horizon for c in conds] == [16, 16, 16, 4, 6, 8, 12, 16] + [16] * 5
+    assert all(c.members == 0 and c.rho == "" and c.delay_steps == 0 for c in conds if c.family != "act")
+    assert [c.rho for c in conds if c.family == "act"] == ["0.2", "0.5", "0.8", "0.9", "1.0"]   # App. B
     with pytest.raises(ValueError, match="unknown baseline 'rt_cache_L7'; closest: 'rt_cache_L"):
         check_baseline("rt_cache_L7")
 
