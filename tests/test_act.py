@@ -228,10 +228,8 @@ def test_controller_closed_loop_follows_the_fixed_schedule():
 
 
 def test_manifest_needs_act_enabled(tmp_path):
-    text = (REPO / "manifests" / "smoke.toml").read_text().replace(
-        'baselines = ["sp_vla_official", "sp_vla_x8", "rt_cache_L8"]', 'baselines = ["act_rho0.5"]')
     path = tmp_path / "bad.toml"
-    path.write_text(text)
+    path.write_text(TINY_MANIFEST.format(enabled="false", baselines='["act_rho0.5"]'))
     env = dict(os.environ, ULAP_ARTIFACTS=str(tmp_path / "a"), ULAP_REPORTS=str(tmp_path / "r"))
     proc = subprocess.run([sys.executable, "-m", "stages.cli", "status", "--manifest", str(path)], cwd=REPO,
                           env=env, capture_output=True, text=True, timeout=120)
