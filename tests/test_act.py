@@ -312,3 +312,32 @@ def test_act_stage_and_evaluate_on_a_tiny_manifest(tmp_path):
     priced = (artifact("costs", "tiny_act") / "comparison_costs.csv").read_text()
     assert "act_rho0.5" in priced and "paper_jepa_a6000_act" in priced
     assert "this_machine_act" in (artifact("costs", "tiny_act") / "costs_measured.csv").read_text()
+
+
+def test_act_rows_are_priced_with_the_act_profile_and_listed_in_the_baselines_table():
+    """App. B: ACT queries priced per call with the A6000 ACT figure; the table lists every ACT setting."""
+    from ulap.analysis.comparison_costs import comparison_cost_rows
+    from ulap.analysis.costs import CostProfile, DeviceCost, measured_act_profile
+    from ulap.report.baselines_table import baseline_table
+
+    def ep(cond, fam, v, n_l, rho=""):
+        return {"condition": cond, "family": fam, "rho": rho, "members": 0, "delay_steps": 0, "success": 1,
+                "vla_calls": v, "local_calls": n_l, "risk_evals": 0, "infra_failure": 0}
+
+    vla = DeviceCost("vla", 0.2, 20.0)
+    act = CostProfile("a", vla, DeviceCost("act", 0.025, 2.5))
+    ulap = CostProfile("u", vla, DeviceCost("ulap", 0.017, 1.7, members=1))
+    rows = [ep("vla_only", "vla_only", 10, 0), ep("act_rho0.5", "act", 5, 5, "0.5"),
+            ep("single_rho0.5", "single", 5, 5, "0.5")]
+    out = comparison_cost_rows(rows, {"ulap": ulap, "act": act})
+    got = {(r["profile"], r["condition"]): r["time_per_success_s"] for r in out}
+    assert got[("a", "act_rho0.5")] == pytest.approx(5 * 0.2 + 5 * 0.025) and ("u", "act_rho0.5") not in got
+    summary = [{"condition": c, "family": f, "task": "ALL", "episodes": 1, "successes": 1, "success_rate": 1.0,
+                "retention": 1.0, "call_reduction": 0.5 if f != "vla_only" else 0.0}
+               for c, f in [("vla_only", "vla_only"), ("single_rho0.5", "single"), ("act_rho0.5", "act")]]
+    table = {r["condition"]: r for r in baseline_table(summary, out)}
+    assert table["act_rho0.5"]["profile"] == "a" and table["act_rho0.5"]["speedup"] == pytest.approx(2.0 / 1.125)
+    prof = measured_act_profile({"vla": {"mean": 0.01}, "act": {"mean": 0.004}})
+    assert prof.local_for(0).time_s == 0.004 and prof.vla.time_s == 0.01
+    with pytest.raises(ValueError, match="missing 'act'"):
+        measured_act_profile({"vla": {"mean": 0.01}})
