@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import math
 
-from ulap.io.tables import COSTS, LATENCY, LONGER_CHUNK, REPLAY, SUMMARY
+from ulap.io.tables import COMPARISON_COSTS, COSTS, LATENCY, LONGER_CHUNK, REPLAY, SUMMARY
 from ulap.report.figures import (
     build_baselines,
     build_costs,
@@ -32,6 +32,10 @@ def run(ctx):
     priced = [r for r in COSTS.read(costs.file("costs.csv")) if r["time_per_success_s"] is not None]  # no successes: no cost
     if priced:
         made["costs"] = build_costs(priced, out)
+    compared = [r for r in COMPARISON_COSTS.read(costs.file("comparison_costs.csv"))
+                if r["time_per_success_s"] is not None]   # paper Fig. jepa-spvla: each local path at its own profile
+    if any(r["family"] in ("act", "sp_vla", "rt_cache") for r in compared):
+        made["baselines_costs"] = build_costs(compared, out, name="baselines_costs", table="comparison_costs")
     replay = [r for r in REPLAY.read(ctx.input("replay").file("replay.csv"))
               if r["rmse_reduction_pct"] is not None and not math.isnan(r["rmse_reduction_pct"])]
     if replay:

@@ -186,4 +186,6 @@ def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
                      "speedup = VLA-only time / method time. RT-Cache has no printed device cost in the paper.",
              "tables": [table("baselines", "Baselines in the hybrid framework", rows, BASELINES, [key["evaluate"], key["costs"]])],
              "figures": fig(inp, "baselines", "ACT, SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
-                            "reduction (task ALL)", [key["figures"], key["evaluate"]])}]
+                            "reduction (task ALL)", [key["figures"], key["evaluate"]])
+             + fig(inp, "baselines_costs", "Inference time and energy per successful episode, each local path "
+                   "priced with its comparison profile", [key["figures"], key["costs"]])}]
