@@ -289,29 +289,29 @@ def test_act_stage_and_evaluate_on_a_tiny_manifest(tmp_path):
     off = tmp_path / "off.toml"
     off.write_text(TINY_MANIFEST.format(enabled="false", baselines="[]").replace("tiny_act", "tiny_off"))
     cli("run", "act", manifest=off)
-    d = artifact("act", "tiny_off")
+    d = artifact("act", "off")
     assert sorted(p.name for p in d.iterdir() if p.name != "manifest.json") == ["act.json"]
     assert json.loads((d / "act.json").read_text())["enabled"] is False
 
     on = tmp_path / "on.toml"
     on.write_text(TINY_MANIFEST.format(enabled="true", baselines='["act_rho0.5"]'))
     cli("run", "costs", manifest=on)
-    d = artifact("act", "tiny_act")
+    d = artifact("act", "on")
     meta = json.loads((d / "act.json").read_text())
-    train_info = json.loads((artifact("train", "tiny_act") / "train.json").read_text())
+    train_info = json.loads((artifact("train", "on") / "train.json").read_text())
     assert meta["enabled"] and meta["partition"] == train_info["partitions"][0]   # ULAP's split (App. B)
     curves = (d / "curves.csv").read_text().strip().splitlines()
     assert len(curves) == 1 + 2 and 1 <= meta["selected_epoch"] <= 2
     rows = [dict(zip(*[ln.split(",") for ln in (lines[0], row)]))
-            for lines in [(artifact("evaluate", "tiny_act") / "episodes.csv").read_text().splitlines()]
+            for lines in [(artifact("evaluate", "on") / "episodes.csv").read_text().splitlines()]
             for row in lines[1:]]
     act_rows = [r for r in rows if r["condition"] == "act_rho0.5"]
     assert len(act_rows) == 2 and all(int(r["local_calls"]) >= 1 and r["family"] == "act" for r in act_rows)
-    measured = json.loads((artifact("costs", "tiny_act") / "measured.json").read_text())
+    measured = json.loads((artifact("costs", "on") / "measured.json").read_text())
     assert measured["act"]["mean"] > 0 and measured["act"]["n"] == 2
-    priced = (artifact("costs", "tiny_act") / "comparison_costs.csv").read_text()
+    priced = (artifact("costs", "on") / "comparison_costs.csv").read_text()
     assert "act_rho0.5" in priced and "paper_jepa_a6000_act" in priced
-    assert "this_machine_act" in (artifact("costs", "tiny_act") / "costs_measured.csv").read_text()
+    assert "this_machine_act" in (artifact("costs", "on") / "costs_measured.csv").read_text()
 
 
 def test_act_rows_are_priced_with_the_act_profile_and_listed_in_the_baselines_table():
