@@ -101,7 +101,7 @@ def test_conditions_and_names():
                                           ('"rt_cache_L8", "rt_cache_L8"', "duplicate")])
 def test_bad_baseline_in_manifest_is_one_line(entry, needle, tmp_path):
     text = (REPO / "manifests" / "smoke.toml").read_text()
-    text = text.replace('baselines = ["sp_vla_official", "sp_vla_x8", "rt_cache_L8"]', f"baselines = [{entry}]")
+    text = text.replace('baselines = ["sp_vla_official", "sp_vla_x8", "rt_cache_L8", "act_rho0.5"]', f"baselines = [{entry}]")
     assert entry in text
     path = tmp_path / "bad.toml"
     path.write_text(text)
