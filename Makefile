@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
 
-.PHONY: all smoke ablations mt50 run test bench status verify clean setup chromium $(STAGES)
+.PHONY: all smoke ablations act mt50 run test bench status verify clean setup chromium $(STAGES)
 
 all: $(STAMP)
 	$(ULAP) run --manifest default $(ARGS)
@@ -25,6 +25,10 @@ smoke: $(STAMP)
 # `$(ULAP) run --manifest ablations` also builds each variant's own replay/plan/costs/figures/report.
 ablations: $(STAMP)
 	$(ULAP) run report variants --manifest ablations $(ARGS)
+
+# The ACT baseline beside VLA-ULAP, SP-VLA and RT-Cache on the robosuite chain (manifests/act.toml).
+act: $(STAMP)
+	$(ULAP) run --manifest act $(ARGS)
 
 # MetaWorld MT50, four suites at 50 eval states per task (README: hours on 2 cores; made for Ray:
 # `make mt50 ARGS="--executor ray --ray-address auto"`).

@@ -33,7 +33,12 @@ PAPER_SCALE = {
                  "latency": {"task": "lift_moving", "delay_steps": 3, "exec_horizon": 8, "rho": "1/2",
                              "episodes": 50}},
     "plan": {"robots": {"lift": 10, "stack": 10, "pick_place_can": 10}, "capacity": 20.0},
+    # §4.2: LeRobot-size ACT (width 512) under the same fixed scheduler, 120 epochs
+    "act": {"enabled": True, "size": "paper", "epochs": 120},
 }
+PAPER_SCALE["evaluate"]["baselines"] = [
+    "sp_vla_official", "sp_vla_x8", "sp_vla_x32", "rt_cache_L4", "rt_cache_L6", "rt_cache_L8", "rt_cache_L12",
+    "rt_cache_L16", "act_rho0.2", "act_rho0.5", "act_rho0.8", "act_rho0.9", "act_rho1.0"]
 
 
 def profiles() -> dict[str, dict]:

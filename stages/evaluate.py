@@ -1,5 +1,5 @@
 """`evaluate` stage: closed-loop grids (VLA-only vs VLA-ULAP over local fractions), latency-aware
-runs, the longer-chunk baseline, the SP-VLA / RT-Cache baselines (paper §4.2), paired statistics and
+runs, the longer-chunk baseline, the ACT / SP-VLA / RT-Cache baselines (paper §4.2), paired statistics and
 the consistency checks of the per-episode rows."""
 from __future__ import annotations
 
@@ -73,6 +73,17 @@ def disturbances(p) -> dict | None:
     return dict(p["benchmark"]["disturbances"]) if on else None
 
 
+def act_checkpoint(ctx, info: dict) -> str:
+    """The act stage's checkpoint directory (paper App. B: ACT trained on ULAP's corpus and episode split)."""
+    art = ctx.input("act")
+    meta = json.loads(art.file("act.json").read_text())
+    ctx.require("ACT baseline trained", bool(meta.get("enabled")),
+                "evaluate.baselines lists ACT conditions but the act artifact is empty (act.enabled = false)")
+    ctx.check("ACT episode split = ULAP member 0's", info["partitions"][0], meta["partition"])
+    ctx.check("ACT tasks = ULAP's", info["tasks"], meta["tasks"])
+    return str(art.path)
+
+
 def run(ctx):
     info = json.loads(ctx.input("train").file("train.json").read_text())
     records = json.loads(ctx.input("audit").file("eval_states.json").read_text())
@@ -83,7 +94,8 @@ def run(ctx):
                                                  p["initial_states"]["eval_count"], info, records,
                                                  str(ctx.input("train").path), memory, calibration,
                                                  benchmark=p["benchmark"]["name"],
-                                                 disturbances=disturbances(p))
+                                                 disturbances=disturbances(p),
+                                                 act_dir=lambda: act_checkpoint(ctx, info))
     results = ctx.map(evaluate_episode, items, desc="episodes")
     rows = [r["row"] for r in results]
     for r in results:
