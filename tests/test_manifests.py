@@ -77,7 +77,7 @@ def _load(d: Path, name: str):
     from pipeline.manifest import load_manifest
     from stages.config import ManifestSchema
 
-    return load_manifest(name, d, ManifestSchema)
+    return load_manifest(name, d, ManifestSchema, groups=("benchmarks", "variants"))
 
 
 def test_extends_merges_tables_key_by_key_then_validates(tmp_path):

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 
 from ulap.report.render import format_value, parse_markdown_tables
+from ulap.report.sections import table
+from ulap.report.verify import recompute
 
 RETAIN = 0.95          # paper: the green band, ">= 95 % success-rate retention"
 REPRODUCED, NOT_REPRODUCED, NOT_TESTABLE = "reproduced", "not reproduced", "not testable here"
@@ -243,8 +245,6 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
     """Re-read the main and real-robot tables from report.md and recompute each derived number from the
     episode rows with ulap.report.verify.recompute (independent of the code that built the tables),
     including that the printed selection is the largest call reduction at >= 95 % retention."""
-    from ulap.report.verify import recompute
-
     by_label = {c.label: c for c in chains}
     problems, checked = [], 0
     tables = {t["id"]: t for t in parse_markdown_tables(md_text)}
@@ -320,8 +320,6 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
 def opening_sections(chains: list[Chain], latency: dict[str, list[dict]], figure: list | None,
                      keys: list[str]) -> list[dict]:
     """Main table, main frontier figure, findings, and (with SO-101 chains) the real-robot table."""
-    from ulap.report.sections import table
-
     rows = main_rows(chains)
     found = findings(chains, latency)
     counts = {s: sum(f["status"] == s for f in found) for s in (REPRODUCED, NOT_REPRODUCED, NOT_TESTABLE)}
