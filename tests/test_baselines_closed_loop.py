@@ -81,7 +81,7 @@ def test_run_episode_executes_whole_chunks_when_exec_horizon_is_none():
 def test_run_episode_whole_chunk_errors():
     with pytest.raises(ValueError, match="needs an explicit history_length"):
         run_episode(FakeEnv(), Lengths([4]), max_steps=4, exec_horizon=None)
-    with pytest.raises(ValueError, match=r"returned 2 actions to execute, not more than vla_delay_steps \(2\)"):
+    with pytest.raises(ValueError, match=r"vla_delay_steps > 0 needs a fixed exec_horizon"):
         run_episode(FakeEnv(), Lengths([2]), max_steps=4, exec_horizon=None, history_length=2, vla_delay_steps=2)
     with pytest.raises(ValueError, match="exec_horizon must be an integer >= 1 or None"):
         run_episode(FakeEnv(), Lengths([4]), max_steps=4, exec_horizon=0)

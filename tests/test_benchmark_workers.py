@@ -47,14 +47,17 @@ class LayoutEnv:
 
 
 class Delayed:
-    """'V' chunks of four 4-D actions whose gripper is 1 then 0."""
+    """'V' chunks of five 4-D actions whose gripper is 1 then 0."""
 
     def needs_images(self, decision):
         return False
 
+    def planned_source(self, decision):
+        return "V"
+
     def decide(self, decision, obs, history):
         assert history.shape == (4, 4)
-        chunk = np.full((4, 4), 0.1 * (decision + 1), np.float32)
+        chunk = np.full((5, 4), 0.1 * (decision + 1), np.float32)
         chunk[:, 3] = 1.0 if decision == 0 else 0.0
         return chunk, "V"
 
@@ -65,9 +68,9 @@ def test_run_episode_widths_and_hold_from_the_layout():
     assert r.actions.shape == (8, 4) and r.states.shape == (9, 5) and r.sources[0] == "H"
     # the first hold: zero motion, the middle of the gripper's [0, 1] bounds (nothing executed yet)
     np.testing.assert_array_equal(r.actions[0], [0, 0, 0, 0.5])
-    # the second decision's delayed step: the first chunk has no rows left -> hold with the last
-    # executed gripper command (1.0)
-    np.testing.assert_array_equal(r.actions[4], [0, 0, 0, 1.0])
+    # the second decision's delayed step: the first chunk's own last row (paper §4.5: no hold after the first)
+    np.testing.assert_allclose(r.actions[4], [0.1, 0.1, 0.1, 1.0])
+    np.testing.assert_allclose(r.actions[5], [0.2, 0.2, 0.2, 0.0])
     with pytest.raises(ValueError, match=r"expected \[>= 4, 4\] finite values"):
         class Wide(Delayed):
             def decide(self, decision, obs, history):

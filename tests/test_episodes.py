@@ -1,4 +1,4 @@
-"""Episode runner semantics (exec horizon, history, latency model, recording) and MCAP episode files."""
+"""Episode runner semantics (exec horizon, history, recording; the latency model: test_latency.py) and MCAP episode files."""
 import numpy as np
 import pytest
 
@@ -43,6 +43,9 @@ class Script:
     def needs_images(self, decision):
         return self.images
 
+    def planned_source(self, decision):
+        return self.sources[decision % len(self.sources)]
+
     def decide(self, decision, obs, history):
         self.calls.append((decision, int(obs[STATE][0]), history.copy(), IMAGE in obs))
         chunk = np.zeros((self.length, 7), np.float32)
@@ -70,21 +73,7 @@ def test_exec_horizon_and_history():
     assert not r.success and r.frames == [] and r.states is None
 
 
-def test_latency_continues_previous_chunk_and_skips_prefix():
-    env = FakeEnv()
-    r = run_episode(env, Script("VLV"), max_steps=12, exec_horizon=4, vla_delay_steps=2)
-    # d0 (V): nothing pending -> hold; then its actions 2,3.  d1 (L): no delay.  d2 (V): the
-    # previous (local) chunk continues with its actions 4,5, then the VLA chunk from index 2.
-    assert r.actions[:, 0].tolist() == [0, 0, 2, 3, 100, 101, 102, 103, 104, 105, 202, 203]
-    assert "".join(r.sources) == "HHVVLLLLLLVV"
-    assert r.actions[0, 6] == 0.0 and r.actions[0, :6].tolist() == [0] * 6  # hold before any command
-    assert r.boundaries.tolist() == [0, 4, 8]  # the decision grid does not move
-
-
-def test_latency_holds_with_last_gripper_when_chunk_exhausted():
-    r = run_episode(FakeEnv(), Script("V", length=4, grip=0.7), max_steps=8, exec_horizon=4, vla_delay_steps=1)
-    assert "".join(r.sources) == "HVVVHVVV"
-    np.testing.assert_allclose(r.actions[4], [0, 0, 0, 0, 0, 0, 0.7])
+# latency-aware execution (paper §4.5): tests/test_latency.py
 
 
 def test_stops_at_success_mid_chunk():
@@ -155,7 +144,7 @@ def test_mcap_roundtrip(tmp_path):
     assert e["frame_steps"].tolist() == [f["step"] for f in r.frames]
     for key in (IMAGE, WRIST_IMAGE):
         assert np.array_equal(e[key], np.stack([f[key] for f in r.frames]))  # PNG is lossless
-    assert e["chunk_sources"] == r.schedule and e["chunk_steps"].tolist() == r.boundaries.tolist()
+    assert e["chunk_sources"] == r.schedule and e["chunk_steps"].tolist() == r.issued.tolist()
     assert all(np.array_equal(a, c["chunk"]) for a, c in zip(e["chunks"], r.chunks))
     assert np.array_equal(e["initial_state"], r.initial_state) and e["initial_state"].dtype == np.float64
     m = e["metadata"]
