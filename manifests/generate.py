@@ -5,7 +5,8 @@
 Each profile extends `default.toml` (the embedded robosuite suite: LIBERO and the paper's VLAs need a
 hub and a GPU, see README) and restores the paper's protocol sizes and training recipe (App. B):
   - paper_scale:  100 rollouts per task (GR00T budget), 50 eval initial states per task,
-                  120 epochs with 8 warmup, two-member ensemble, fractions 0.2-1.0, latency k = 3.
+                  120 epochs with 8 warmup, two-member ensemble, fractions 0.2-1.0 (the latency
+                  experiment has its own predictor: manifests/latency.toml).
   - paper_theia:  paper_scale with the paper's frozen Theia-Tiny encoder from a local copy
                   (`encode.theia_path`: point it at your copy; nothing is downloaded).
   - paper_remote: paper_scale with the base policy served over the openpi websocket protocol.
@@ -28,9 +29,7 @@ PAPER_SCALE = {
     "initial_states": {"eval_count": 50},                                      # App. B: 50 per task
     "collect": {"attempts": 100},                                              # GR00T: 100-rollout budget
     "train": {"epochs": 120, "warmup_epochs": 8},                              # App. B recipe
-    "evaluate": {"risk_aware": True, "recordings_per_condition": 2,
-                 "latency": {"task": "lift_moving", "delay_steps": 3, "exec_horizon": 8, "rho": "1/2",
-                             "episodes": 50}},
+    "evaluate": {"risk_aware": True, "recordings_per_condition": 2},             # latency: manifests/latency.toml
     "plan": {"robots": {"lift": 10, "stack": 10, "pick_place_can": 10}, "capacity": 20.0},
 }
 

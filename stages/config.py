@@ -192,6 +192,9 @@ class Train(Section):
     split_seed: int = 0
     threads: int = Field(2, ge=1)
     max_train_examples: int = Field(0, ge=0)            # 0 = all; caps CPU time in small profiles
+    # predictor horizon: actions predicted = executed actions in its history; None = benchmark.chunk_length.
+    # Paper App. "LIBERO-Safety x pi0.5": five from the five previously executed (VLA chunks of ten)
+    horizon: int | None = Field(None, ge=1, le=64)
 
     @model_validator(mode="after")
     def _warmup(self):
@@ -201,11 +204,15 @@ class Train(Section):
 
 
 class Latency(Section):
-    task: str = "lift_moving"                           # the dynamic variant (paper §4.5)
-    delay_steps: int = Field(3, ge=0)                   # paper App. LIBERO-Safety: 3
-    exec_horizon: int = Field(8, ge=1)                  # actions executed per call on the dynamic task
-    rho: str = "1/2"
-    episodes: int = Field(20, ge=1)
+    """Latency-aware execution (paper §4.5, App. "LIBERO-Safety x pi0.5"): VLA-only vs VLA-ULAP under a
+    VLA delay of `delay_steps` control steps (local delay 0), the VLA's chunk length benchmark.chunk_length
+    (paper: ten generated), `exec_horizon` executed by both paths; needs a predictor of that horizon
+    (train.horizon), trained on rollouts with these chunks (manifests/latency.toml)."""
+    task: str = "lift_moving"                           # a dynamic task (paper: LIBERO-Safety obstacle avoidance)
+    delay_steps: int = Field(3, ge=0)                   # paper App.: "three injected delay steps for the VLA"
+    exec_horizon: int = Field(5, ge=1)                  # paper App.: "both paths execute five per decision"
+    rho: str = "0.5"                                    # paper App.: "a fixed 50% local schedule"
+    episodes: int = Field(100, ge=1)                    # per condition (paper: 50 initial states x 4 = 200)
 
     @field_validator("rho")
     @classmethod
@@ -214,7 +221,7 @@ class Latency(Section):
 
 
 class Evaluate(Section):
-    tasks: list[str] = Field(min_length=1)
+    tasks: list[str]                                    # [] = only the latency block (manifests/latency.toml)
     fractions: list[str] = Field(default_factory=lambda: [f"{i / 10:.1f}" for i in range(2, 11)], min_length=1)
     families: list[Literal["single", "ensemble"]] = Field(default_factory=lambda: ["single", "ensemble"], min_length=1)
     risk_aware: bool = False
@@ -225,7 +232,7 @@ class Evaluate(Section):
     backend: Literal["torch", "onnx"] = "onnx"          # local path (ulap/predictor/local_path.py); match encode.backend
     threads: int = Field(1, ge=1)                       # torch/ORT threads per worker (fixed: results
                                                         # must not depend on the worker count)
-    latency: Latency | None = Latency()
+    latency: Latency | None = None                      # [evaluate.latency]: its own predictor, manifests/latency.toml
 
     @field_validator("latency", mode="before")
     @classmethod
@@ -307,14 +314,32 @@ class ManifestSchema(Section):
             if h <= self.benchmark.chunk_length:
                 raise ValueError(f"evaluate.longer_chunks: expected H' > benchmark.chunk_length "
                                  f"({self.benchmark.chunk_length}), got {h}")
-        lat = self.evaluate.latency
-        if lat is not None and lat.task not in self.benchmark.tasks:
-            raise ValueError(f"evaluate.latency.task: '{lat.task}' is not in benchmark.tasks {self.benchmark.tasks}")
-        if lat is not None and not lat.delay_steps < lat.exec_horizon <= self.benchmark.chunk_length:
-            raise ValueError(f"evaluate.latency: expected delay_steps < exec_horizon <= benchmark.chunk_length "
-                             f"({self.benchmark.chunk_length}), got {lat.delay_steps} and {lat.exec_horizon}")
+        self._check_latency()
         for t in self.evaluate.tasks:
             if t in self.benchmark.exec_horizon:
                 raise ValueError(f"evaluate.tasks: '{t}' has a benchmark.exec_horizon override; the grid executes "
                                  f"H = {self.benchmark.chunk_length} actions per call (use the latency block)")
         return self
+
+    def _check_latency(self):
+        """The latency block's chunk arithmetic (paper App. "LIBERO-Safety x pi0.5": 10 generated, 3 elapsed,
+        5 executed; ULAP predicts 5 from the 5 previously executed) and who may use a shorter predictor."""
+        lat, H = self.evaluate.latency, self.benchmark.chunk_length
+        horizon = self.train.horizon or H
+        if not self.evaluate.tasks and lat is None:
+            raise ValueError("evaluate.tasks: empty and evaluate.latency is off: nothing to evaluate")
+        if horizon != H and self.evaluate.tasks:
+            raise ValueError(f"train.horizon: {horizon} differs from benchmark.chunk_length ({H}); the grid executes "
+                             f"H actions of each local chunk: only the latency block may use it (evaluate.tasks = [])")
+        if lat is None:
+            return
+        if lat.task not in self.benchmark.tasks:
+            raise ValueError(f"evaluate.latency.task: '{lat.task}' is not in benchmark.tasks {self.benchmark.tasks}")
+        if not lat.delay_steps < lat.exec_horizon or lat.delay_steps + lat.exec_horizon > H:
+            raise ValueError(f"evaluate.latency: expected delay_steps < exec_horizon and delay_steps + exec_horizon <= "
+                             f"benchmark.chunk_length ({H}: the VLA's chunk holds the skipped prefix and the executed "
+                             f"actions), got {lat.delay_steps} and {lat.exec_horizon}")
+        if horizon != lat.exec_horizon:
+            raise ValueError(f"evaluate.latency.exec_horizon: expected the predictor horizon {horizon} (train.horizon, "
+                             f"else benchmark.chunk_length): ULAP predicts the executed actions from as many previously "
+                             f"executed ones, never a padded history (paper: five from five), got {lat.exec_horizon}")

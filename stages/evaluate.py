@@ -106,9 +106,10 @@ def run(ctx):
                              expected_conditions=list(tasks_of))
     ctx.require("evaluation consistency", not fails, "; ".join(fails[:3]))
     # VLA-only is rho-independent: rerunning a sample in this process must reproduce it exactly
-    sample = [it for it in items if it["condition"]["family"] == "vla_only"][:2]
+    ref = "vla_only" if any(r["family"] == "vla_only" for r in rows) else "latency_vla_only"  # latency-only manifests
+    sample = [it for it in items if it["condition"]["family"] == ref][:2]
     again = [evaluate_episode(dict(it, save_episode=False))["row"] for it in sample]
-    drift = compare_reruns([r for r in rows if r["condition"] == "vla_only"][:len(again)], again)
+    drift = compare_reruns([r for r in rows if r["family"] == ref][:len(again)], again)
     ctx.require("VLA-only identical across reruns", not drift, "; ".join(drift[:3]))
     ctx.count("episodes", len(rows))
     ctx.count("conditions", len(tasks_of))

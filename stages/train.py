@@ -17,7 +17,8 @@ def run(ctx):
     feats = ctx.input("encode")
     rows = FEATURES.read(feats.file("features.csv"))
     tasks = list(bench["tasks"])
-    job = {"feature_dir": str(feats.path), "rows": rows, "tasks": tasks, "horizon": bench["chunk_length"],
+    horizon = tp["horizon"] or bench["chunk_length"]   # predicted = history length (paper App. LIBERO-Safety: 5)
+    job = {"feature_dir": str(feats.path), "rows": rows, "tasks": tasks, "horizon": horizon,
            "stride": bench["stride"], "grid": enc["grid"], "model": dict(tp["model"]), **{k: tp[k] for k in
            ("epochs", "warmup_epochs", "batch_size", "lr", "weight_decay", "seed", "threads")}}
     ex = examples_for(job)
@@ -52,7 +53,7 @@ def run(ctx):
         (ctx.out / "risk.json").write_text(json.dumps(meta, sort_keys=True) + "\n")
     info = {"tasks": tasks, "members": tp["members"], "encoder": enc["encoder"], "grid": enc["grid"],
             "encoder_kwargs": {"source": enc["theia_path"]} if enc["encoder"] == "theia-tiny" and enc["theia_path"] else {},
-            "horizon": bench["chunk_length"], "examples": len(ex), "risk_k": k_nn,
+            "horizon": horizon, "examples": len(ex), "risk_k": k_nn,
             "partitions": [p.to_dict() for p in parts],
             "selected_epochs": [r["member"].selected_epoch for r in results]}
     (ctx.out / "train.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")

@@ -106,7 +106,8 @@ def evaluate_episode(item: dict) -> dict:
         try:
             res = run_episode(env, ctrl, max_steps=max_steps,
                               exec_horizon=None if factory.whole_chunk else cond.exec_horizon,
-                              vla_delay_steps=cond.delay_steps, history_length=item["chunk_length"],
+                              vla_delay_steps=cond.delay_steps,
+                              history_length=item.get("history_length", item["chunk_length"]),
                               record_stride=item["stride"] if item["save_episode"] else None)
             break
         except InfrastructureError:
@@ -149,11 +150,13 @@ def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: 
     by_task: dict[str, list] = {}
     for r in records:
         by_task.setdefault(r["task"], []).append(r)
-    plan = [(c, ev["tasks"], eval_count) for c in grid_conditions(ev, H, K)]
+    plan = [(c, ev["tasks"], eval_count) for c in grid_conditions(ev, H, K)] if ev["tasks"] else []
     if ev.get("latency"):
         lat = ev["latency"]
         plan += [(c, [lat["task"]], lat["episodes"]) for c in latency_conditions(lat, K)]
-    common = {"camera_size": bench["camera_size"], "chunk_length": H, "stride": bench["stride"],
+    # the local path's history: its trained horizon (train.horizon; paper App. LIBERO-Safety: 5 of a 10-action VLA chunk)
+    common = {"camera_size": bench["camera_size"], "chunk_length": H, "history_length": int(info.get("horizon", H)),
+              "stride": bench["stride"],
               "policy": policy, "train_dir": train_dir, "backend": ev["backend"], "threads": ev["threads"]}
     if benchmark is not None:
         common["benchmark"] = benchmark
