@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
 
-.PHONY: all smoke ablations test bench status verify clean setup chromium $(STAGES)
+.PHONY: all smoke ablations latency test bench status verify clean setup chromium $(STAGES)
 
 all: $(STAMP)
 	$(ULAP) run --manifest default $(ARGS)
@@ -25,6 +25,11 @@ smoke: $(STAMP)
 # `$(ULAP) run --manifest ablations` also builds each variant's own replay/plan/costs/figures/report.
 ablations: $(STAMP)
 	$(ULAP) run report variants --manifest ablations $(ARGS)
+
+# Paper §4.5 / App. "LIBERO-Safety x pi0.5": VLA-only vs VLA-ULAP under a 3-step VLA delay, 10 generated /
+# 5 executed, its own 5-from-5 predictor, 100 episodes per condition (manifests/latency.toml; reports/latency/).
+latency: $(STAMP)
+	$(ULAP) run --manifest latency $(ARGS)
 
 test: $(STAMP) chromium
 	$(PY) -m pytest $(ARGS)

@@ -25,6 +25,7 @@ def run(ctx):
     bench, ev = ctx.params["benchmark"], ctx.params["evaluate"]
     members = sorted({1, info["members"]})   # the single predictor and the K-member ensemble
     measured = measure({"init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+                        "history_length": int(info.get("horizon", bench["chunk_length"])),   # train.horizon
                         "policy": ctx.params["collect"]["policy"], "train_dir": str(ctx.input("train").path),
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
                         "task_index": info["tasks"].index(init["task"]),

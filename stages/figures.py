@@ -19,7 +19,9 @@ def run(ctx):
     ev, costs = ctx.input("evaluate"), ctx.input("costs")
     summary = SUMMARY.read(ev.file("summary.csv"))
     out = ctx.out / "figures"
-    made = {"frontier": build_frontier(summary, out, name="frontier")}
+    made = {}
+    if any(not r["family"].startswith("latency") for r in summary):   # no grid: manifests/latency.toml
+        made["frontier"] = build_frontier(summary, out, name="frontier")
     overall = [r for r in summary if r["task"] == "ALL"]
     if any(r["family"] in ("sp_vla", "rt_cache") for r in overall):  # paper §4.2, Fig. jepa-spvla
         made["baselines"] = build_baselines(overall, out)

@@ -18,7 +18,7 @@ def measure(item: dict) -> dict:
     try:
         policy = build_policy(item["policy"], item["chunk_length"], env)
         policy.reset(rec["task"], int(rec["seed"]))
-        hist = np.zeros((item["chunk_length"], env.action.dim), np.float32)
+        hist = np.zeros((item.get("history_length", item["chunk_length"]), env.action.dim), np.float32)
         out = {"vla": profile_latency(lambda: policy.act(obs), **item["timing"])}
         for members in item["members"]:
             local = local_predictor(item["train_dir"], members, item["backend"], item["threads"], env.action)

@@ -101,10 +101,14 @@ def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
             [("family_a", "text"), ("family_b", "text")] + paired, [key["evaluate"]])]})
     lat = [r for r in summary if r["family"].startswith("latency") and r["task"] == "ALL"]
     if lat:
+        vs = _latency_vs_paper(lat)
         out.append({"title": "Latency-aware execution (paper §4.5)",
-                    "text": "VLA delay of k control steps (local delay 0) on the dynamic task; the pending request "
-                            "lets the previous chunk keep executing and the elapsed prefix of the reply is skipped.",
-                    "tables": [table("latency", "Latency-aware runs", lat, FRONTIER, [key["evaluate"]])],
+                    "text": ["VLA delay of k control steps (local delay 0) on the dynamic task: the VLA request leaves "
+                             "k steps before the interval ends (it sees that step's observation), the current chunk "
+                             "keeps executing and the elapsed prefix of the reply is skipped.", vs["text"]],
+                    "tables": [table("latency", "Latency-aware runs", lat, FRONTIER, [key["evaluate"]]),
+                               table("latency_paper", "Ours beside the paper's Table ulap-safety (pi0.5, LIBERO-Safety)",
+                                     vs["rows"], vs["spec"], [key["evaluate"]])],
                     "figures": fig(inp, "latency", "VLA-only vs VLA-ULAP under delay", [key["figures"]])})
     longer = LONGER_CHUNK.read(inp.file("evaluate", "longer_chunk.csv"))
     if longer:
@@ -185,3 +189,33 @@ def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
              "tables": [table("baselines", "Baselines in the hybrid framework", rows, BASELINES, [key["evaluate"], key["costs"]])],
              "figures": fig(inp, "baselines", "SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
                             "reduction (task ALL)", [key["figures"], key["evaluate"]])}]
+
+
+# paper §4.5, Table ulap-safety: (task, pi0.5-only successes, VLA-ULAP successes, episodes, VLA-call reduction)
+PAPER_LATENCY = (("Moka pots -> stove", 155, 177, 200, 0.518), ("Mug -> microwave", 100, 131, 200, 0.525))
+
+
+def _latency_vs_paper(lat: list[dict]) -> dict:
+    """The paper's latency rows beside ours (gain in pp, call reduction, exact McNemar) and a plain verdict."""
+    spec = [("source", "text"), ("task", "text"), ("vla_only", "percent:1"), ("vla_ulap", "percent:1"),
+            ("gain_pp", "fixed:1"), ("call_reduction", "percent:1"), ("mcnemar_p", "sci:2")]
+    rows = [{"source": "paper", "task": t, "vla_only": a / n, "vla_ulap": b / n, "gain_pp": 100 * (b - a) / n,
+             "call_reduction": red, "mcnemar_p": ""} for t, a, b, n, red in PAPER_LATENCY]
+    base = {r["condition"]: r for r in lat if r["family"] == "latency_vla_only"}
+    texts = []
+    for r in (r for r in lat if r["family"] == "latency_ulap"):
+        ref = next(b for b in base.values() if b["condition"].endswith(r["condition"].rsplit("_", 1)[-1]))
+        gain = 100 * (r["success_rate"] - ref["success_rate"])
+        rows.append({"source": "ours", "task": r["condition"], "vla_only": ref["success_rate"],
+                     "vla_ulap": r["success_rate"], "gain_pp": gain, "call_reduction": r["call_reduction"],
+                     "mcnemar_p": r["mcnemar_p"]})
+        p = r["mcnemar_p"]
+        sig = p != "" and p < 0.05
+        verdict = ("a significant gain, in the paper's direction" if gain > 0 and sig else
+                   f"a gain in the paper's direction, not significant at 0.05 with {r['episodes']} paired episodes: "
+                   "not established here" if gain > 0 else "no gain: the paper's result is not reproduced here")
+        texts.append(f"{r['condition']}: VLA-ULAP {r['successes']}/{r['episodes']} vs VLA-only {ref['successes']}/"
+                     f"{ref['episodes']} under delay, {gain:+.1f} pp (paper: +11.0 and +15.5 pp), VLA-call reduction "
+                     f"{100 * r['call_reduction']:.1f} % (paper: 51.8 % and 52.5 %), exact McNemar p = "
+                     f"{'n/a' if p == '' else f'{p:.3g}'}: {verdict}.")
+    return {"rows": rows, "spec": spec, "text": " ".join(texts)}
