@@ -21,7 +21,6 @@ attempts = 3
 min_success_rate = 0.6
 [evaluate]
 tasks = ["lift"]
-latency = {{ task = "lift", delay_steps = 3, episodes = 2 }}
 """
 
 pytestmark = pytest.mark.slow

@@ -342,8 +342,7 @@ def test_dataset_content_enters_collect_key(dataset, tmp_path):
     from stages.app import build_app
     man = tmp_path / "m.toml"
     man.write_text(f'[experiment]\nname = "m"\n[benchmark]\ntasks = ["lift"]\ncamera_size = {SIZE}\n'
-                   f'[collect]\nsource = "lerobot:{dataset}"\nmin_success_rate = 0.5\n[evaluate]\ntasks = ["lift"]\n'
-                   'latency = { task = "lift" }\n')
+                   f'[collect]\nsource = "lerobot:{dataset}"\nmin_success_rate = 0.5\n[evaluate]\ntasks = ["lift"]\n')
     os.environ["ULAP_ARTIFACTS"] = str(tmp_path / "store")
     try:
         def key():
@@ -479,7 +478,6 @@ epochs = 2
 warmup_epochs = 1
 [evaluate]
 tasks = ["lift"]
-latency = {{ task = "lift", delay_steps = 3, episodes = 2 }}
 """
 
 KEY = ("from pipeline.engine import Engine; from stages.app import build_app; import sys; app = build_app(); "

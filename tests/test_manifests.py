@@ -16,7 +16,6 @@ tasks = ["lift", "lift_moving"]
 attempts = 2
 [evaluate]
 tasks = ["lift"]
-latency = { task = "lift_moving", delay_steps = 3, episodes = 2 }
 """
 
 
@@ -41,7 +40,7 @@ def test_shipped_manifests_validate(name, tmp_path):
     (("[evaluate]", "[evaluate]\nfractions = [\"1.5\"]"), ["evaluate.fractions", "(0, 1]"]),
     (("[evaluate]", "[evaluate]\nfractions = []"), ["evaluate.fractions", "at least 1"]),
     (("[evaluate]", "[evaluate]\nlonger_chunks = [8]"), ["evaluate.longer_chunks", "H' > benchmark.chunk_length"]),
-    (("delay_steps = 3", "delay_steps = -1"), ["evaluate.latency.delay_steps", "greater than or equal to 0"]),
+    (("[evaluate]", "[evaluate]\nlatency = { delay_steps = -1 }"), ["evaluate.latency.delay_steps", "greater than or equal to 0"]),
     (("[evaluate]", "[evaluate]\nfamiles = [\"single\"]"), ["evaluate.familes", "did you mean 'evaluate.families'"]),
     (("[train]" if False else "[collect]", "[train]\nepochs = 2\nwarmup_epochs = 4\n[collect]"), ["train.warmup_epochs"]),
 ])
@@ -83,10 +82,10 @@ def _load(d: Path, name: str):
 def test_extends_merges_tables_key_by_key_then_validates(tmp_path):
     _write(tmp_path, "base", GOOD)
     _write(tmp_path, "child", 'extends = "base"\n[experiment]\nname = "child"\n[collect]\nmin_success_rate = 0.5\n'
-                              '[evaluate]\nlatency = { episodes = 7 }\n')
+                              '[train]\nmodel = { state_mlp = false }\n')
     m = _load(tmp_path, "child").data
     assert m["experiment"]["name"] == "child" and m["collect"]["attempts"] == 2 and m["collect"]["min_success_rate"] == 0.5
-    assert m["evaluate"]["latency"]["episodes"] == 7 and m["evaluate"]["latency"]["delay_steps"] == 3
+    assert m["train"]["model"]["state_mlp"] is False and m["train"]["model"]["history"] is True
     assert m["evaluate"]["tasks"] == ["lift"]
 
 
