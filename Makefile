@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
 
-.PHONY: all smoke ablations latency test bench status verify clean setup chromium $(STAGES)
+.PHONY: all smoke ablations latency act mt50 run test bench status verify clean setup chromium $(STAGES)
 
 all: $(STAMP)
 	$(ULAP) run --manifest default $(ARGS)
@@ -30,6 +30,19 @@ ablations: $(STAMP)
 # 5 executed, its own 5-from-5 predictor, 100 episodes per condition (manifests/latency.toml; reports/latency/).
 latency: $(STAMP)
 	$(ULAP) run --manifest latency $(ARGS)
+
+# The ACT baseline beside VLA-ULAP, SP-VLA and RT-Cache on the robosuite chain (manifests/act.toml).
+act: $(STAMP)
+	$(ULAP) run --manifest act $(ARGS)
+
+# MetaWorld MT50, four suites at 50 eval states per task (README: hours on 2 cores; made for Ray:
+# `make mt50 ARGS="--executor ray --ray-address auto"`).
+mt50: $(STAMP)
+	$(ULAP) run --manifest metaworld_mt50 $(ARGS)
+
+# One stage instance of a chain: `make run STAGE=evaluate:metaworld` (see `make status`).
+run: $(STAMP)
+	$(ULAP) run $(STAGE) --manifest $(MANIFEST) $(ARGS)
 
 test: $(STAMP) chromium
 	$(PY) -m pytest $(ARGS)

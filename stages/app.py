@@ -1,7 +1,7 @@
 """The vla-ulap DAG: which stages exist, what they depend on, which manifest keys they read.
 
-collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus replay, plan and
-claims (see README), and `variants`, which gathers `evaluate` of the base manifest and of every
+collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus act (the ACT
+baseline, encode -> act -> evaluate / costs), replay, plan and claims (see README), and `variants`, which gathers `evaluate` of the base manifest and of every
 `[variants.NAME]` (paper App. "Ablation studies"; the engine runs each variant as instances
 `stage:NAME`, sharing every artifact whose key the variant leaves unchanged). Stage modules are thin: read inputs, call `ulap`, write outputs and checks.
 Each stage declares the dotted manifest keys it reads; only those enter its key (a change to
@@ -80,20 +80,24 @@ def export_variants(artifact: Path, reports: Path) -> None:
 
 STAGES = [
     Stage("collect", "stages.collect:run",
-          params=BENCH + ("initial_states.train_set", "initial_states.train_seed", "initial_states.train_placement",
+          params=BENCH + ("benchmark.suite", "initial_states.train_set", "initial_states.train_seed", "initial_states.train_placement",
                           "collect"),
           description="base-policy rollouts on the train initial states (MCAP per episode)"),
     Stage("audit", "stages.audit:run", deps=("collect",),
           params=("benchmark.name", "initial_states.eval_set", "initial_states.eval_seed", "initial_states.eval_count",
                   "initial_states.eval_placement", "audit", "evaluate.tasks", "evaluate.latency"),
           description="eval initial states, proven disjoint from the train ones"),
-    Stage("encode", "stages.encode:run", deps=("collect", "audit"), params=ENCODER + ("encode.backend",),
+    Stage("encode", "stages.encode:run", deps=("collect",), after=("audit",), params=ENCODER + ("encode.backend",),
           data_paths=encoder_weights, description="frozen encoder features of every recorded frame (float16)"),
     Stage("train", "stages.train:run", deps=("encode",),
           params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride") + ENCODER + ("train",),
           description="ULAP ensemble members + embedding-risk bank"),
-    Stage("evaluate", "stages.evaluate:run", deps=("train", "audit", "encode"),
-          params=BENCH + ("initial_states.eval_count", "collect.policy") + ENCODER + ("encode.backend", "evaluate"),
+    Stage("act", "stages.act:run", deps=("encode",),
+          params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride", "train.split_seed", "act"),
+          description="ACT baseline (CVAE, LeRobot's architecture) on the frozen features, ULAP's split"),
+    Stage("evaluate", "stages.evaluate:run", deps=("train", "audit", "encode", "act"),
+          params=BENCH + ("benchmark.suite", "initial_states.eval_count", "initial_states.eval_placement",
+                          "collect.policy") + ENCODER + ("encode.backend", "evaluate"),
           data_paths=encoder_weights,
           description="closed-loop grids, latency-aware runs, longer chunks, SP-VLA/RT-Cache, paired statistics"),
     Stage("replay", "stages.replay:run", deps=("collect", "encode", "train"),
@@ -101,18 +105,19 @@ STAGES = [
           description="offline adaptive-scheduler comparison vs fixed, with the oracle bound"),
     Stage("plan", "stages.plan:run", deps=("evaluate",), params=("plan",),
           description="fleet planner: local fraction per task under a server budget (LP)"),
-    Stage("costs", "stages.costs:run", deps=("evaluate", "train", "audit"),
+    Stage("costs", "stages.costs:run", deps=("evaluate", "train", "audit", "act"),
           params=("benchmark.camera_size", "benchmark.chunk_length", "collect.policy", "evaluate.backend",
-                  "evaluate.threads", "costs") + ENCODER, data_paths=encoder_weights,
+                  "evaluate.threads", "costs", "encode.backend") + ENCODER, data_paths=encoder_weights,
           description="time/energy per successful episode; this machine's latencies measured (volatile)"),
     Stage("figures", "stages.figures:run", deps=("evaluate", "costs", "replay"),
           description="figures (Vega-Lite -> SVG/PNG)"),
     Stage("claims", "stages.claims:run", params=("claims",), description="audit the paper's reported numbers"),
-    Stage("report", "stages.report:run",
-          deps=("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures", "claims"),
-          params=("report", "collect.policy"), reads_manifest_name=True,
-          export=export_report, description="HTML + Markdown report"),
-    Stage("variants", "stages.variants:run", deps_all_variants=("evaluate",),
+    Stage("report", "stages.report:run", deps=("claims",),
+          deps_all_variants=("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures"),
+          gather_groups=("benchmarks",), params=("report",), reads_manifest_name=True,
+          export=export_report, description="HTML + Markdown report: main table across [benchmarks.*], one "
+                                            "part per benchmark chain, claims audit"),
+    Stage("variants", "stages.variants:run", deps_all_variants=("evaluate",), gather_groups=("variants",),
           params=("encode.grid", "encode.encoder", "report.title"), reads_manifest_name=True, export=export_variants,
           description="each [variants.NAME] vs the base: frontier, exact McNemar + Holm per fraction, paper findings"),
 ]
@@ -121,7 +126,7 @@ STAGES = [
 
 def build_app() -> App:
     return App(name="ulap", root=ROOT, stages=STAGES, schema=ManifestSchema, packages=("stages", "ulap"),
-               env_keys=ENV_KEYS, canonicalize=canonicalize,
+               env_keys=ENV_KEYS, canonicalize=canonicalize, instance_groups=("benchmarks", "variants"),
                store_dir=os.environ.get("ULAP_ARTIFACTS") or None,    # tests point these at temp dirs
                reports_dir=os.environ.get("ULAP_REPORTS") or None,
                file_checks={".mcap": _mcap_readable})

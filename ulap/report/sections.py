@@ -22,7 +22,7 @@ from ulap.io.tables import (
     REPLAY,
     SUMMARY,
 )
-from ulap.report.baselines_table import baseline_table
+from ulap.report.baselines_table import BASELINE_FAMILIES, baseline_table
 
 UPSTREAM = ("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures", "claims")
 
@@ -51,8 +51,23 @@ def fig(inp, name, caption, keys):
              "svg": str(inp.file("figures", f"figures/{name}.svg")), "source_keys": keys}]
 
 
-def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
-    """The report's sections (render.render_report's input) from the upstream artifacts."""
+def sections(inp: ReportInputs, manifest: str, policy: str, *, label: str = "", prefix: str = "",
+             claims: bool = True) -> list[dict]:
+    """The sections of one benchmark chain (render.render_report's input) from its upstream artifacts:
+    titles start with `label`, table ids with `prefix` (so one report holds several chains), and the
+    claims audit comes last unless `claims` is False."""
+    out = _chain_sections(inp, manifest, policy)
+    if claims:
+        out.append(claims_section(inp))
+    for sec in out[:len(out) - claims]:
+        if label:
+            sec["title"] = f"{label}: {sec['title']}"
+        for t in sec.get("tables", []):
+            t["id"] = prefix + t["id"]
+    return out
+
+
+def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
     key = {n: inp.key(n) for n in UPSTREAM}
     summary = SUMMARY.read(inp.file("evaluate", "summary.csv"))
     collect_rows = COLLECT_EPISODES.read(inp.file("collect", "episodes.csv"))
@@ -81,6 +96,15 @@ def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
                 "tables": [table("frontier", "Frontier per condition", grid, FRONTIER, [key["evaluate"]])],
                 "figures": fig(inp, "frontier", "Success rate vs VLA-call reduction; star and dashed line: VLA-only; "
                                "green: >= 95 % retention, amber: 90-95 %.", [key["figures"], key["evaluate"]])})
+    if inp.has("evaluate", "summary_suites.csv"):
+        suites = [r for r in SUMMARY.read(inp.file("evaluate", "summary_suites.csv"))
+                  if not r["family"].startswith("latency")]
+        if len({r["task"] for r in suites}) > 1:   # paper: per-suite results (LIBERO's four suites)
+            out.append({"title": "Per suite", "text": "Each suite's tasks pooled; McNemar exact vs VLA-only on the "
+                                                      "same initial states, Holm across the fractions of each suite.",
+                        "tables": [table("frontier_suites", "Frontier per suite (column task = suite)", suites,
+                                         FRONTIER, [key["evaluate"]])],
+                        "figures": fig(inp, "frontier_suites_tasks", "Per-suite panels", [key["figures"]])})
     per_task = [r for r in summary if r["task"] != "ALL" and not r["family"].startswith("latency")]
     out.append({"title": "Per task", "tables": [table("frontier_tasks", "Frontier per task", per_task, FRONTIER, [key["evaluate"]])],
                 "figures": fig(inp, "frontier_tasks", "Per-task panels", [key["figures"]])})
@@ -153,17 +177,21 @@ def sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
                                                   ("time_reduction", "percent:1"), ("energy_reduction", "percent:1")],
                                  [key["costs"]])],
                 "figures": fig(inp, "costs", "Time (and energy) per successful episode", [key["figures"]])})
+    return out
+
+
+def claims_section(inp: ReportInputs) -> dict:
+    """The audit of the paper's printed numbers (the claims stage)."""
     claims = CLAIMS.read(inp.file("claims", "claims.csv"))
     counts = {}
     for c in claims:
         counts[c["status"]] = counts.get(c["status"], 0) + 1
-    out.append({"title": "Audit of the paper's reported numbers",
-                "text": f"{len(claims)} claims: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
-                        + ". Full list in claims.md.",
-                "tables": [table("claims", "Claims ledger audit", claims, [("id", "text"), ("status", "text"),
-                                                                ("reported", "text"), ("recomputed", "text"),
-                                                                ("rule", "text")], [key["claims"]])]})
-    return out
+    return {"title": "Audit of the paper's reported numbers",
+            "text": f"{len(claims)} claims: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+                    + ". Full list in claims.md.",
+            "tables": [table("claims", "Claims ledger audit", claims, [("id", "text"), ("status", "text"),
+                                                            ("reported", "text"), ("recomputed", "text"),
+                                                            ("rule", "text")], [inp.key("claims")])]}
 
 
 BASELINES = [("condition", "text"), ("task", "text"), ("selection", "text"), ("episodes", "int"),
@@ -173,22 +201,26 @@ BASELINES = [("condition", "text"), ("task", "text"), ("selection", "text"), ("e
 
 
 def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
-    """Paper §4.2 / Fig. jepa-spvla: SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
-    if not any(r["family"] in ("sp_vla", "rt_cache") for r in summary):
+    """Paper §4.2 / Fig. jepa-spvla: ACT, SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
+    if not any(r["family"] in BASELINE_FAMILIES for r in summary):
         return []
     priced = (COMPARISON_COSTS.read(inp.file("costs", "comparison_costs.csv"))
               if inp.has("costs", "comparison_costs.csv") else [])
     rows = baseline_table(summary, priced)
     names = ", ".join(sorted({r["profile"] for r in rows if r["profile"]})) or "none"
     return [{"title": "Baselines in the hybrid framework (paper §4.2)",
-             "text": "SP-VLA: the VLA chunk executed exactly, then one ridge-extrapolated action per decision while "
+             "text": "ACT: a CVAE action-chunk policy (LeRobot's architecture on the frozen encoder's features, z = 0 "
+                     "at inference) replacing ULAP under the same fixed scheduler (local calls = ACT queries). "
+                     "SP-VLA: the VLA chunk executed exactly, then one ridge-extrapolated action per decision while "
                      "its gates allow (local calls = extrapolated actions). RT-Cache: standalone retrieval (no VLA "
                      "call), top-5 cosine neighbours among training-split teacher frames, mean of their following "
                      "chunks. Time per successful episode from the comparison cost profiles (" + names + "); "
                      "speedup = VLA-only time / method time. RT-Cache has no printed device cost in the paper.",
              "tables": [table("baselines", "Baselines in the hybrid framework", rows, BASELINES, [key["evaluate"], key["costs"]])],
-             "figures": fig(inp, "baselines", "SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
-                            "reduction (task ALL)", [key["figures"], key["evaluate"]])}]
+             "figures": fig(inp, "baselines", "ACT, SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
+                            "reduction (task ALL)", [key["figures"], key["evaluate"]])
+             + fig(inp, "baselines_costs", "Inference time and energy per successful episode, each local path "
+                   "priced with its comparison profile", [key["figures"], key["costs"]])}]
 
 
 # paper §4.5, Table ulap-safety: (task, pi0.5-only successes, VLA-ULAP successes, episodes, VLA-call reduction)
@@ -219,3 +251,4 @@ def _latency_vs_paper(lat: list[dict]) -> dict:
                      f"{100 * r['call_reduction']:.1f} % (paper: 51.8 % and 52.5 %), exact McNemar p = "
                      f"{'n/a' if p == '' else f'{p:.3g}'}: {verdict}.")
     return {"rows": rows, "spec": spec, "text": " ".join(texts)}
+
