@@ -37,7 +37,8 @@ def run(ctx):
     act_item = ({"act_dir": str(act.path), "encoder": {"name": enc["encoder"], "grid": enc["grid"],
                                                        "backend": enc["backend"], "theia_path": enc["theia_path"]}}
                 if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
-    measured = measure({**act_item,"init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+    measured = measure({**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+                        "history_length": int(info.get("horizon", bench["chunk_length"])),   # train.horizon
                         "policy": ctx.params["collect"]["policy"], "train_dir": str(ctx.input("train").path),
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
                         "task_index": info["tasks"].index(init["task"]),

@@ -19,7 +19,9 @@ def run(ctx):
     ev, costs = ctx.input("evaluate"), ctx.input("costs")
     summary = SUMMARY.read(ev.file("summary.csv"))
     out = ctx.out / "figures"
-    made = {"frontier": build_frontier(summary, out, name="frontier")}
+    made = {}
+    if any(not r["family"].startswith("latency") for r in summary):   # no grid: manifests/latency.toml
+        made["frontier"] = build_frontier(summary, out, name="frontier")
     suites = SUMMARY.read(ev.file("summary_suites.csv"))
     if len({r["task"] for r in suites}) > 1:   # per-suite panels (paper: one panel per LIBERO suite)
         made["frontier_suites"] = build_frontier([r for r in summary if r["task"] == "ALL"] + suites, out,
