@@ -27,7 +27,7 @@ def engine(app, tmp_path, edits: dict | None = None) -> Engine:
     (tmp_path / "m" / "default.toml").write_text((ROOT / "manifests" / "default.toml").read_text())
     path = tmp_path / "m" / "variant.toml"
     path.write_text(text)
-    return Engine(app, load_manifest(str(path), tmp_path / "m", app.schema))
+    return Engine(app, load_manifest(str(path), tmp_path / "m", app.schema, groups=app.instance_groups))
 
 
 def test_stage_keys_take_only_the_keys_the_stage_reads(app, tmp_path):
@@ -80,7 +80,13 @@ def test_ablation_variants_change_only_the_stages_they_reach(app):
     assert [d for d in e.instance("variants").deps][:2] == ["evaluate", "evaluate:no_state_mlp"]
 
 
-def test_default_and_smoke_have_no_variant_instances(app):
+def test_default_and_smoke_have_benchmark_chains_but_no_variant_instances(app):
     for name in ("default", "smoke"):
-        e = Engine(app, app.load_manifest(name))
-        assert e.order == app.order and "variants" not in e.key_parts("claims", {})
+        m = app.load_manifest(name)
+        assert {v.group for v in m.variants.values()} == {"benchmarks"}
+        e = Engine(app, m)
+        assert [n for n in e.order if ":" not in n] == app.order and "variants" not in e.key_parts("claims", {})
+        # the gathering stages read only their own group: variants none, report every benchmark chain
+        assert [d for d in e.instance("variants").deps] == ["evaluate"]
+        assert e.instance("report").deps.count("evaluate") == 1 and len(
+            [d for d in e.instance("report").deps if d.startswith("evaluate")]) == 1 + len(m.variants)

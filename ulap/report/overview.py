@@ -88,8 +88,10 @@ def main_rows(chains: list[Chain]) -> list[dict]:
     for ch in chains:
         st = condition_stats(ch.episodes)
         ref = next((s for s in st.values() if s["family"] == "vla_only"), None)
+        if ref is None:      # no grid in this chain (latency-aware runs only)
+            continue
         row = {"benchmark": ch.label, "base_policy": ch.bench.get("policy", ""), "chain": ch.name,
-               "episodes": ref["n"] if ref else None, "vla_only_success": ref["success_rate"] if ref else None}
+               "episodes": ref["n"], "vla_only_success": ref["success_rate"]}
         for fam in ("single", "ensemble"):
             c = select(st, fam)
             row[f"{fam}_condition"] = c or "none >= 95 %"
@@ -258,8 +260,9 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
             continue
         truth = recompute(ch.episodes)
         family = {e["condition"]: e["family"] for e in ch.episodes}
-        want = {"episodes": sum(1 for e in ch.episodes if e["condition"] == "vla_only"),
-                "vla_only_success": truth[("vla_only", "ALL")]["success_rate"]}
+        ref = truth.get(("vla_only", "ALL"))
+        want = {"episodes": sum(1 for e in ch.episodes if e["condition"] == "vla_only") or None,
+                "vla_only_success": ref["success_rate"] if ref else None}
         for fam in ("single", "ensemble"):
             ok = [(t["call_reduction"], t["success_rate"], c) for (c, task), t in truth.items() if task == "ALL"
                   and family[c] == fam and t["retention"] is not None and t["retention"] >= RETAIN - 1e-12]

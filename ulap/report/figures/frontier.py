@@ -275,15 +275,16 @@ def build_benchmarks_frontier(summaries: dict, out_dir, *, name: str = "main_fro
     (paper Figs. ulap-fixed / jepa-ulap-fixed / cosmos-ulap-fixed: one panel per base policy x benchmark)."""
     if not summaries:
         raise ValueError("main frontier: no benchmark chains")
-    panels, fams = [], set()
+    panels = []
     groups = {}
     for label, rows in summaries.items():
         g = _summary_points([r for r in require_rows(rows, f"summary of {label}") if r.get("task") == "ALL"],
                             f"summary of {label}", set(families))
-        if "ALL" not in g:
-            raise ValueError(f"summary of {label}: no task ALL rows")
-        groups[label] = g["ALL"]
-        fams |= g["ALL"]["families"]
+        if "ALL" in g:       # a chain without a grid (e.g. latency-aware runs only) has no frontier
+            groups[label] = g["ALL"]
+    if not groups:
+        return []
+    fams = set().union(*(g["families"] for g in groups.values()))
     order = _family_order(fams)
     for k, (label, g) in enumerate(groups.items()):
         panels.append(frontier_panel(g["points"], g["baseline"], label, order, width=300, height=230, prefix=f"b{k}_"))
