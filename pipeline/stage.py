@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 import math
 import sys
 from dataclasses import dataclass, field
@@ -203,6 +204,10 @@ class Context:
         print(f"[{self.stage}] {message}", file=sys.stderr, flush=True)
 
     def count(self, name: str, value) -> None:
+        try:    # counts go into the artifact's manifest.json (strict JSON: no NaN or infinity)
+            json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise PipelineError(f"stage '{self.stage}': count '{name}': {value!r} is not a finite JSON value ({exc})") from None
         self.counts[name] = value
 
     def check(self, name: str, expected, found, tol: float = 0.0) -> None:

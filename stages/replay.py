@@ -22,6 +22,8 @@ def run(ctx):
     train, feats, col = ctx.input("train"), ctx.input("encode"), ctx.input("collect")
     info = json.loads(train.file("train.json").read_text())
     member = load_member(train.path / "members" / "0")
+    ctx.require("embedding-risk bank trained", "risk.json" in train.files,
+                "train has no embedding-risk bank (no validation episodes): raise collect.attempts")
     risk = risk_model(str(train.path))
     part = info["partitions"][0]
     episodes = {r["init_id"]: r for r in COLLECT_EPISODES.read(col.file("episodes.csv"))}

@@ -3,6 +3,7 @@ macro-task standardized RMSE (paper App. B), plus the embedding-risk bank (App. 
 from __future__ import annotations
 
 import json
+import math
 
 from safetensors.numpy import save_file
 
@@ -38,10 +39,12 @@ def run(ctx):
         ctx.check(f"member {k} test split fixed", sorted(parts[0].test), sorted(parts[k].test))
         ctx.check(f"member {k} partition sizes", [len(parts[0].train), len(parts[0].val)],
                   [len(parts[k].train), len(parts[k].val)])
-        best = min(m.curves, key=lambda r: (r["val_macro_rmse"], r["epoch"]))
+        finite = [r for r in m.curves if math.isfinite(r["val_macro_rmse"])]
+        # no validation episodes (tiny data): the trainer keeps the last epoch
+        best = min(finite, key=lambda r: (r["val_macro_rmse"], r["epoch"])) if finite else m.curves[-1]
         ctx.check(f"member {k} selected epoch = argmin val macro RMSE", best["epoch"], m.selected_epoch)
         ctx.count(f"member{k}/selected_epoch", m.selected_epoch)
-        ctx.count(f"member{k}/val_macro_rmse", best["val_macro_rmse"])
+        ctx.count(f"member{k}/val_macro_rmse", best["val_macro_rmse"] if finite else None)
     cols = ["member", "epoch", "train_loss", "val_loss", "val_macro_rmse", "lr"]
     write_csv(ctx.out / "curves.csv", cols, [{c: r[c] for c in cols} for r in curves])
 

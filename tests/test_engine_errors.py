@@ -89,3 +89,18 @@ def test_failing_check_publishes_nothing(demo):
 
 def test_show_missing(demo):
     one_line_error(demo.cli("show", "total", check=False), "no artifact for stage 'total'")
+
+
+def test_a_count_that_is_not_finite_json_is_a_one_line_error_naming_stage_and_count(tmp_path):
+    import math
+
+    import pytest
+
+    from pipeline.errors import PipelineError
+    from pipeline.stage import Context
+
+    ctx = Context(stage="train:mw", out=tmp_path, params={}, manifest=None, inputs={}, mapper=None)
+    ctx.count("ok", 1.5)
+    with pytest.raises(PipelineError, match=r"stage 'train:mw': count 'rmse': nan is not a finite JSON value"):
+        ctx.count("rmse", math.nan)
+    assert ctx.counts == {"ok": 1.5}

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[1] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "23ad0330c6de0e1167ce0bca314161bca7f3cd2aa816e8a4d5f2a9bc677d1c76")
+PINNED = (3, "86683fa02b2744a2e5371e585c69b97d447d4c987d6b20a997f58182963582b8")
 
 
 def shaping_hash() -> str:

@@ -237,7 +237,8 @@ def findings(chains: list[Chain], latency_rows: dict[str, list[dict]] | None = N
                                 f"R = {_pct(r['R'])}", "status": REPRODUCED if kept else NOT_REPRODUCED})
     if not any(lat for lat in (latency_rows or {}).values()):
         out.append({"finding": "under VLA delay, VLA-ULAP raises success", "benchmark": "-",
-                    "paper": "+11.0 / +15.5 pp (LIBERO-Safety)", "ours": "no latency-aware runs in this manifest",
+                    "paper": "+11.0 / +15.5 pp (LIBERO-Safety)",
+                    "ours": "no latency-aware runs in this manifest (they need a 5-from-5 predictor: make latency)",
                     "status": NOT_TESTABLE})
     return out
 
