@@ -336,8 +336,8 @@ def _split_row(line: str) -> list[str]:
 
 SEPARATOR = re.compile(r"^\|(\s*:?-{3,}:?\s*\|)+\s*$")
 CAPTION = re.compile(r"^\*\*Table (\d+)\.\*\* ?(.*)$")
-TABLE_ID = re.compile(r"^[a-z][a-z0-9_]*$")
-ID_LINE = re.compile(r"^<!-- table:([a-z][a-z0-9_]*) -->$")
+TABLE_ID = re.compile(r"^[a-z][a-z0-9_]*(\.[a-z][a-z0-9_]*)?$")   # "frontier", or "metaworld.frontier" for a chain
+ID_LINE = re.compile(r"^<!-- table:([a-z][a-z0-9_]*(?:\.[a-z][a-z0-9_]*)?) -->$")
 
 
 def parse_markdown_tables(md_text: str) -> list[dict]:
