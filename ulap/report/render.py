@@ -204,7 +204,7 @@ def _prepare(sections, out_dir: Path) -> list[dict]:
                 if not p.is_file():
                     raise ValueError(f"{fw}: field '{k}' file {str(p)!r} does not exist")
             src = paths.get("png") or paths["svg"]
-            rel = f"figures/{src.name}"
+            rel = f"figures/{fig.get('prefix', '')}{src.name}"   # prefix: one chain's figures among several
             data = src.read_bytes()
             if rel in copied and copied[rel] != data:
                 raise ValueError(f"{fw}: two different figures are both named {src.name!r}")

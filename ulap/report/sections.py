@@ -64,6 +64,8 @@ def sections(inp: ReportInputs, manifest: str, policy: str, *, label: str = "", 
             sec["title"] = f"{label}: {sec['title']}"
         for t in sec.get("tables", []):
             t["id"] = prefix + t["id"]
+        for f in sec.get("figures", []):
+            f["prefix"] = prefix.replace(".", "_")
     return out
 
 
