@@ -329,7 +329,7 @@ class ManifestSchema(Section):
 
     @model_validator(mode="after")
     def _cross(self):
-        if not self.evaluate.tasks:
+        if not self.evaluate.tasks and self.evaluate.latency is None:   # with a latency block: latency runs only
             object.__setattr__(self.evaluate, "tasks",
                                [t for t in self.benchmark.tasks if t not in self.benchmark.exec_horizon])
         for t in self.evaluate.tasks:

@@ -62,7 +62,7 @@ def test_base_is_valid(tmp_path):
     (("delay_steps = 3", "delay_steps = 5"), "expected delay_steps < exec_horizon"),
     (("tasks = []", 'tasks = ["lift_moving"]'), "train.horizon: 5 differs from benchmark.chunk_length (10)"),
     (('latency = { task = "lift_moving", delay_steps = 3, exec_horizon = 5, rho = "0.5", episodes = 4 }',
-      "latency = false"), "evaluate.tasks: empty and evaluate.latency is off"),
+      "latency = false"), "train.horizon: 5 differs from benchmark.chunk_length (10)"),   # empty tasks: every task
     (("[train]\nhorizon = 5\n", ""), "evaluate.latency.exec_horizon: expected the predictor horizon 10"),
 ])
 def test_inconsistent_latency_settings(tmp_path, edit, needle):
