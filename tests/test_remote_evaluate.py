@@ -14,7 +14,7 @@ def test_served_teacher_matches_in_process():
     base = {"init": rec, "camera_size": 64, "chunk_length": 16, "stride": 4, "train_dir": "", "backend": "torch",
             "threads": 1, "task_index": 0, "save_episode": False}
     for cond in (Condition("vla_only", "vla_only", "vla_only", 16), Condition("longer_chunk_H24", "longer_chunk", "vla_only", 24),
-                 Condition("latency_vla_only_k3", "latency_vla_only", "vla_only", 16, "", 0, 3)):
+                 Condition("latency_vla_only_k3", "latency_vla_only", "vla_only", 8, "", 0, 3)):   # 3 elapsed + 8 <= 16
         local = evaluate_episode(dict(base, condition=cond.to_dict(), policy="teacher"))["row"]
         remote = evaluate_episode(dict(base, condition=cond.to_dict(), policy="served:teacher"))["row"]
         assert remote == local and local["steps"] > 0
