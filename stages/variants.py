@@ -1,6 +1,6 @@
 """`variants` stage (gathers every variant's `evaluate`): the base manifest against each variant on one
-frontier table with exact McNemar + Holm per fraction, a figure, and the paper's ablation findings
-beside ours (paper App. "Ablation studies"). Every printed number is re-read from report.md and
+frontier table with exact McNemar + Holm per fraction, one figure per ablation topic, where success
+falls below 95 % retention per variant, and the paper's ablation findings beside ours (paper App. "Ablation studies"). Every printed number is re-read from report.md and
 recomputed from the episode rows; any difference fails the stage. Exported as variants.html /
 variants.md next to the main report."""
 from __future__ import annotations
@@ -8,7 +8,8 @@ from __future__ import annotations
 from ulap.io.tables import EPISODES
 from ulap.report.figures.variants import build_variants
 from ulap.report.render import parse_markdown_tables, render_report
-from ulap.report.variants import FINDINGS, VARIANTS, compare, finding, sections, verify, vla_only_identical
+from ulap.report.variants import (CLIFF, FINDINGS, VARIANTS, cliffs, compare, finding, sections, topic, verify,
+                                  vla_only_identical)
 
 
 def run(ctx):
@@ -29,21 +30,30 @@ def run(ctx):
         ctx.count(f"vla_only_identical/{variant}", identical[variant])
         ctx.require(f"{variant}: compared on the base's initial states", bool(rows),
                     f"variant {variant} shares no fixed-fraction condition with the base")
+    cliff = cliffs(episodes, ctx.variant_overrides)
     VARIANTS.write(ctx.out / "variants.csv", frontier)
     FINDINGS.write(ctx.out / "variants_findings.csv", findings)
-    figure = None
-    if frontier:
-        refs = [r for r in episodes[""] if r["family"] == "vla_only"]
-        baseline = sum(r["success"] for r in refs) / len(refs)
-        build_variants(frontier, baseline, ctx.out / "figures")
-        figure = {"caption": "Each variant (colour) against the base (orange) over the local fractions; star "
-                             "and dashed line: the base's VLA-only success; green/amber: >= 95 % / 90-95 % retention.",
-                  "png": str(ctx.out / "figures" / "variants_frontier.png"),
-                  "svg": str(ctx.out / "figures" / "variants_frontier.svg"),
-                  "source_keys": [a.key[:16] for a in instances.values()]}
+    CLIFF.write(ctx.out / "variants_cliff.csv", cliff)
+    refs = [r for r in episodes[""] if r["family"] == "vla_only"]
+    baseline = sum(r["success"] for r in refs) / len(refs)
+    figures, by_topic = [], {}
+    for variant in [v for v in instances if v]:
+        by_topic.setdefault(topic(ctx.variant_overrides.get(variant, {})), []).append(variant)
+    for (name, title), members in by_topic.items():
+        rows = [r for r in frontier if r["variant"] in members]
+        if not rows:
+            continue
+        build_variants(rows, baseline, ctx.out / "figures", name=f"variants_{name}", title=title)
+        figures.append({"caption": f"{title}: {', '.join(members)} (one colour each) against the base (orange) "
+                                   "over the local fractions; star and dashed line: the base's VLA-only success; "
+                                   "green/amber: >= 95 % / 90-95 % retention.",
+                        "png": str(ctx.out / "figures" / f"variants_{name}.png"),
+                        "svg": str(ctx.out / "figures" / f"variants_{name}.svg"),
+                        "source_keys": [instances[v].key[:16] for v in ["", *members]]})
+    ctx.count("figures", len(figures))
     keys = {v: a.key[:16] for v, a in instances.items()}
     render_report(ctx.params["report"]["title"] + ": variants",
-                  sections(ctx.manifest.name, frontier, findings, keys, identical, figure), ctx.out)
+                  sections(ctx.manifest.name, frontier, findings, keys, identical, figures, cliff), ctx.out)
     md = (ctx.out / "report.md").read_text()
     problems = verify(md, episodes)
     ctx.require("variant numbers recomputed from episodes", not problems, "; ".join(problems[:3]))

@@ -6,7 +6,7 @@ import pytest
 
 from ulap.analysis.stats import holm, mcnemar_exact
 from ulap.report.render import render_report
-from ulap.report.variants import compare, finding, sections, verify, vla_only_identical
+from ulap.report.variants import cliffs, compare, finding, recompute_cliffs, sections, topic, verify, vla_only_identical
 
 
 def episodes(successes: dict[str, list[int]], calls: dict[str, int], tasks=("lift", "stack")) -> list[dict]:
@@ -73,8 +73,10 @@ def test_findings_put_the_paper_beside_our_verdict():
     assert "than 14x14 at all nine settings" in g14["paper"] and g14["verdict"].startswith("disagrees: variant significantly")
 
 
-def report(tmp_path, rows, findings):
-    render_report("t", sections("ablations", rows, findings, {"": "0" * 16, "v": "1" * 16}, {"v": True}, None), tmp_path)
+def report(tmp_path, rows, findings, cliff=None):
+    cliff = cliffs({"": BASE, "v": WORSE}, {}) if cliff is None else cliff
+    render_report("t", sections("ablations", rows, findings, {"": "0" * 16, "v": "1" * 16}, {"v": True}, [], cliff),
+                  tmp_path)
     return (tmp_path / "report.md").read_text()
 
 
@@ -93,22 +95,56 @@ def test_every_printed_number_is_recomputed_from_episodes(tmp_path):
 
 
 def test_a_manifest_without_variants_reports_nothing_to_compare(tmp_path):
-    render_report("t", sections("default", [], [], {"": "0" * 16}, {}, None), tmp_path)
+    render_report("t", sections("default", [], [], {"": "0" * 16}, {}, []), tmp_path)
     md = (tmp_path / "report.md").read_text()
     assert "declares no [variants.*]" in md and verify(md, {"": BASE}) == []
 
 
+def test_the_cliff_is_the_first_fraction_below_95_percent_retention(tmp_path):
+    steps = episodes({"vla_only": [1] * 19 + [0], "single_rho0.5": [1] * 19 + [0], "single_rho0.7": [1] * 18 + [0] * 2,
+                      "single_rho0.8": [1] * 17 + [0] * 3, "single_rho1.0": [1] * 19 + [0]},
+                     {"vla_only": 8, "single_rho0.5": 4, "single_rho0.7": 3, "single_rho0.8": 2, "single_rho1.0": 1})
+    rows = {r["variant"]: r for r in cliffs({"": BASE, "epochs_30": steps}, {"epochs_30": {"train.epochs": 30}})}
+    # base: 18/20 at 0.5 is 90 % of VLA-only's 20/20 -> falls off at once
+    assert (rows["(base)"]["held_to"], rows["(base)"]["cliff_rho"], rows["(base)"]["cliff_retention"]) == ("none", "0.5", 0.9)
+    # 18/20 over 19/20 = 94.7 % < 95 %: the cliff is at 0.7 although 1.0 recovers; held to 0.5 at 50 % fewer calls
+    e = rows["epochs_30"]
+    assert (e["held_to"], e["held_call_reduction"], e["cliff_rho"], e["cliff_success_rate"]) == ("0.5", 0.5, "0.7", 0.9)
+    assert e["overrides"] == "train.epochs = 30" and e["fractions"] == 4 and e["vla_only_success_rate"] == 0.95
+    held = cliffs({"": episodes({"vla_only": [1] * 20, "single_rho0.5": [1] * 19 + [0]}, {"vla_only": 8, "single_rho0.5": 4})}, {})
+    assert (held[0]["held_to"], held[0]["cliff_rho"], held[0]["cliff_success_rate"]) == ("0.5", "none", None)
+    truth = recompute_cliffs({"": BASE, "epochs_30": steps})
+    assert {k: v for k, v in rows["epochs_30"].items() if k in truth[("epochs_30", "single")]} == truth[("epochs_30", "single")]
+    # printed and re-read: a tampered cliff is caught
+    cl = cliffs({"": BASE, "v": WORSE}, {})
+    md = report(tmp_path, compare(BASE, WORSE, "v"), [], cl)
+    assert verify(md, {"": BASE, "v": WORSE}) == []
+    bad = report(tmp_path, compare(BASE, WORSE, "v"), [], [dict(cl[0], cliff_rho="1.0")] + cl[1:])
+    assert any("variants_cliff: (base)/single cliff_rho printed 1.0, recomputed 0.5" in p
+               for p in verify(bad, {"": BASE, "v": WORSE}))
+
+
+def test_variants_fall_into_the_papers_ablation_topics():
+    assert topic({"train.model.state_mlp": False}) == topic({"train.model.history": False}) == ("inputs", "Input ablations")
+    assert topic({"encode.grid": 14})[0] == "token_grid" and topic({"encode.encoder": "efficientnet-lite2"})[0] == "backbone"
+    assert topic({"train.epochs": 120, "train.warmup_epochs": 8})[0] == "budget"
+    assert topic({"train.epochs": 30, "encode.grid": 1})[0] == topic({})[0] == "other"
+
+
 @pytest.mark.slow
-def test_variants_figure_has_one_panel_per_variant_with_its_own_colour(tmp_path):
+def test_a_topic_figure_has_one_panel_per_family_with_a_colour_per_variant(tmp_path):
     import json
 
     from ulap.report.figures.variants import build_variants
 
     rows = compare(BASE, WORSE, "a") + compare(BASE, BASE, "b")
-    files = build_variants(rows, 1.0, tmp_path)
+    files = build_variants(rows, 1.0, tmp_path, title="Input ablations")
     assert sorted(p.suffix for p in files) == [".json", ".png", ".svg"]
     spec = json.loads((tmp_path / "variants_frontier.vl.json").read_text())
-    assert [p["title"] for p in spec["concat"]] == ["a vs base (single)", "b vs base (single)"]
+    assert spec["title"]["text"] == "Input ablations"
+    assert [p["title"] for p in spec["concat"]] == ["a, b vs base (single)"]
+    labels = [p["family_label"] for p in spec["concat"][0]["data"]["values"]]
+    assert labels.count("base (single)") == 2 and labels.count("a (single)") == labels.count("b (single)") == 2
     scales = [e["color"]["scale"] for p in spec["concat"] for layer in p["layer"]
               for e in [layer.get("encoding", {})] if "color" in e]
     assert scales and all(s["domain"] == ["VLA only", "base (single)", "a (single)", "b (single)"] for s in scales)

@@ -23,7 +23,15 @@ from ulap.report.render import format_value, parse_markdown_tables
 
 FAMILIES = ("single", "ensemble")
 ALPHA = 0.05
-FRONTIER_ID, FINDINGS_ID = "variants_frontier", "variants_findings"
+RETAINED = Fraction(95, 100)     # the paper's retention bar (>= 95 % of VLA-only success, §4.1)
+FRONTIER_ID, FINDINGS_ID, CLIFF_ID = "variants_frontier", "variants_findings", "variants_cliff"
+
+# Ablation topics, each one comparison figure (paper App. "Ablation studies": input ablations, token
+# grid, backbone scale); a variant belongs to the topic that owns every key it overrides.
+TOPICS = (("inputs", "Input ablations", ("train.model.state_mlp", "train.model.history")),
+          ("token_grid", "Spatial visual-token resolution", ("encode.grid",)),
+          ("backbone", "Vision-backbone scale", ("encode.encoder",)),
+          ("budget", "Training budget", ("train.epochs", "train.warmup_epochs")))
 
 VARIANTS = Table("variants.csv", (
     ("variant", "str"), ("family", "str"), ("rho", "str"), ("condition", "str"), ("episodes", "int"),
@@ -35,6 +43,12 @@ FINDINGS = Table("variants_findings.csv", (
     ("variant_higher", "int"), ("significant", "int"), ("min_holm_p", "float?"), ("ours", "str"),
     ("verdict", "str")))
 
+CLIFF = Table("variants_cliff.csv", (
+    ("variant", "str"), ("family", "str"), ("overrides", "str"), ("episodes", "int"),
+    ("vla_only_success_rate", "float"), ("fractions", "int"), ("held_to", "str"),
+    ("held_call_reduction", "float?"), ("cliff_rho", "str"), ("cliff_success_rate", "float?"),
+    ("cliff_retention", "float?")))
+
 FRONTIER_SPEC = [("variant", "text"), ("family", "text"), ("rho", "text"), ("episodes", "int"),
                  ("base_success_rate", "percent:1"), ("variant_success_rate", "percent:1"),
                  ("base_call_reduction", "percent:1"), ("variant_call_reduction", "percent:1"),
@@ -42,6 +56,11 @@ FRONTIER_SPEC = [("variant", "text"), ("family", "text"), ("rho", "text"), ("epi
 FINDINGS_SPEC = [("variant", "text"), ("overrides", "text"), ("paper", "text"), ("fractions", "int"),
                  ("base_higher", "int"), ("variant_higher", "int"), ("significant", "int"),
                  ("min_holm_p", "sci:2"), ("ours", "text"), ("verdict", "text")]
+CLIFF_SPEC = [("variant", "text"), ("family", "text"), ("overrides", "text"), ("episodes", "int"),
+              ("vla_only_success_rate", "percent:1"), ("fractions", "int"), ("held_to", "text"),
+              ("held_call_reduction", "percent:1"), ("cliff_rho", "text"), ("cliff_success_rate", "percent:1"),
+              ("cliff_retention", "percent:1")]
+VERIFIED_CLIFF = [c for c, _ in CLIFF_SPEC if c not in ("variant", "family", "overrides")]
 VERIFIED_FRONTIER = [c for c, f in FRONTIER_SPEC if f != "text"]
 VERIFIED_FINDINGS = ("fractions", "base_higher", "variant_higher", "significant", "min_holm_p")
 
@@ -64,6 +83,15 @@ def _paper(key: str, value, base: Mapping) -> dict | None:
                 "statistically significant success difference at any fraction: exact McNemar, Holm across "
                 "fractions, all adjusted p > 0.71 (App. Ablation studies, vision-backbone scale)"}
     return None
+
+
+def topic(overrides: Mapping) -> tuple[str, str]:
+    """(name, title) of the ablation topic owning every overridden key; ("other", ...) otherwise."""
+    keys = set(overrides)
+    for name, title, owned in TOPICS:
+        if keys and keys <= set(owned):
+            return name, title
+    return "other", "Other variants"
 
 
 def _overrides_text(overrides: Mapping) -> str:
@@ -130,6 +158,44 @@ def compare(base_rows, variant_rows, variant: str) -> list[dict]:
         mine = [r for r in out if r["family"] == fam]
         for r, adj in zip(mine, holm([r["mcnemar_p"] for r in mine])):
             r["holm_p"] = adj
+    return out
+
+
+def cliffs(episodes: Mapping[str, list[dict]], overrides: Mapping[str, Mapping]) -> list[dict]:
+    """CLIFF rows, the base ("") first: per instance and family, how far the local fraction can rise before
+    success falls below 95 % of that instance's own VLA-only success. held_to = the largest evaluated rho
+    at which it and every smaller one retain >= 95 %; cliff = the first that does not ("none")."""
+    out = []
+    for variant, rows in episodes.items():
+        conds = _conditions(rows, f"variant {variant}" if variant else "base")
+        ref = _vla_only(conds, f"variant {variant}" if variant else "base")
+        ref_success, ref_calls = Fraction(sum(e["success"] for e in ref.values()), len(ref)), \
+            sum(e["vla_calls"] for e in ref.values())
+        by_family: dict[str, list] = defaultdict(list)
+        for cond, eps in conds.items():
+            first = next(iter(eps.values()))
+            if first["family"] in FAMILIES and first["rho"] is not None:
+                if set(eps) != set(ref):
+                    raise ValueError(f"variant {variant or '(base)'}: condition {cond} is not on the VLA-only "
+                                     f"condition's initial states")
+                by_family[first["family"]].append((first["rho"], eps))
+        for fam in sorted(by_family, key=FAMILIES.index):
+            held, cliff = None, None
+            for rho, eps in sorted(by_family[fam], key=lambda t: t[0]):
+                success = Fraction(sum(e["success"] for e in eps.values()), len(eps))
+                if ref_success and success / ref_success < RETAINED:
+                    cliff = (rho, success, success / ref_success)
+                    break
+                held = (rho, eps)
+            calls = sum(e["vla_calls"] for e in held[1].values()) if held else None
+            out.append({"variant": variant or "(base)", "family": fam,
+                        "overrides": _overrides_text(overrides.get(variant, {})), "episodes": len(ref),
+                        "vla_only_success_rate": float(ref_success), "fractions": len(by_family[fam]),
+                        "held_to": format_fraction(held[0]) if held else "none",
+                        "held_call_reduction": float(1 - Fraction(calls, ref_calls)) if held and ref_calls else None,
+                        "cliff_rho": format_fraction(cliff[0]) if cliff else "none",
+                        "cliff_success_rate": float(cliff[1]) if cliff else None,
+                        "cliff_retention": float(cliff[2]) if cliff else None})
     return out
 
 
@@ -202,8 +268,9 @@ def table(table_id, caption, rows, spec, keys):
 
 
 def sections(manifest: str, frontier: list[dict], findings: list[dict], keys: dict[str, str],
-             identical: dict[str, bool], figure: dict | None) -> list[dict]:
-    """render.render_report sections: the frontier comparison and the findings (keys: variant -> key16)."""
+             identical: dict[str, bool], figures: list[dict], cliff: list[dict] = ()) -> list[dict]:
+    """render.render_report sections: the frontier comparison (one figure per ablation topic), the
+    findings, and where success falls off per variant (keys: variant -> key16)."""
     if not keys or len(keys) == 1:
         return [{"title": "Variants", "text": f"Manifest {manifest} declares no [variants.*]: nothing to compare.",
                  "tables": [table(FRONTIER_ID, "Base vs variant per local fraction", [], FRONTIER_SPEC,
@@ -217,10 +284,17 @@ def sections(manifest: str, frontier: list[dict], findings: list[dict], keys: di
              f"Holm across the fractions of each variant and family (paper App. Ablation studies).",
              "VLA-only episodes identical to the base's in: " + (", ".join(same) or "none")
              + (f"; different in: {', '.join(differ)}" if differ else "") + "."]
-    figs = [figure] if figure else []
     return [{"title": "Variants vs the base: success and VLA-call reduction per local fraction", "text": notes,
              "tables": [table(FRONTIER_ID, "Base vs variant per local fraction", frontier, FRONTIER_SPEC,
-                              list(keys.values()))], "figures": figs},
+                              list(keys.values()))], "figures": list(figures)},
+            {"title": "Where success falls off",
+             "text": ["Per instance and family: held_to is the largest local fraction up to which every "
+                      "evaluated fraction keeps >= 95 % of the instance's own VLA-only success, with the VLA-call "
+                      "reduction there; cliff_rho is the first fraction that does not, with its success and "
+                      "retention (success / VLA-only success). For a training-budget sweep this is where the "
+                      "cliff moves with the epochs."],
+             "tables": [table(CLIFF_ID, "Retention >= 95 % per instance and family", list(cliff), CLIFF_SPEC,
+                              list(keys.values()))]},
             {"title": "The paper's ablation findings beside ours",
              "text": ["Verdicts: direction = which success rate is higher at most fractions; significance = "
                       f"Holm-adjusted McNemar p < {ALPHA}. With tens of episodes per fraction a direction "
@@ -272,11 +346,57 @@ def recompute(episodes: dict[str, list[dict]]) -> dict[tuple, dict]:
     return truth
 
 
+def recompute_cliffs(episodes: dict[str, list[dict]]) -> dict[tuple, dict]:
+    """(variant label, family) -> every number of the cliff table, in integer arithmetic from the rows."""
+    truth = {}
+    for variant, rows in episodes.items():
+        ref = [r for r in rows if r["family"] == "vla_only"]
+        n_ref, s_ref, c_ref = len(ref), sum(int(r["success"]) for r in ref), sum(int(r["vla_calls"]) for r in ref)
+        per = defaultdict(lambda: defaultdict(list))
+        for r in rows:
+            if r["family"] in FAMILIES and str(r["rho"]) not in ("", "None"):
+                per[r["family"]][Fraction(str(r["rho"]))].append(r)
+        for fam, by_rho in per.items():
+            held = cliff = None
+            for rho in sorted(by_rho):
+                eps = by_rho[rho]
+                s = sum(int(r["success"]) for r in eps)
+                if 100 * s * n_ref < 95 * s_ref * len(eps):        # s/n < 0.95 * s_ref/n_ref
+                    cliff = (rho, s / len(eps), (s * n_ref) / (len(eps) * s_ref))
+                    break
+                held = (rho, sum(int(r["vla_calls"]) for r in eps))
+            truth[(variant or "(base)", fam)] = {
+                "episodes": n_ref, "vla_only_success_rate": s_ref / n_ref if n_ref else None,
+                "fractions": len(by_rho), "held_to": format_fraction(held[0]) if held else "none",
+                "held_call_reduction": 1 - held[1] / c_ref if held and c_ref else None,
+                "cliff_rho": format_fraction(cliff[0]) if cliff else "none",
+                "cliff_success_rate": cliff[1] if cliff else None, "cliff_retention": cliff[2] if cliff else None}
+    return truth
+
+
 def verify(md_text: str, episodes: dict[str, list[dict]]) -> list[str]:
-    """Every derived number of the frontier and findings tables of report.md, recomputed from episodes."""
+    """Every derived number of the frontier, findings and cliff tables of report.md, recomputed from episodes."""
     truth = recompute(episodes)
     tables = {t["id"]: t for t in parse_markdown_tables(md_text)}
     problems, checked = [], 0
+    if CLIFF_ID in tables:
+        cliff, cfmt, seen = recompute_cliffs(episodes), dict(CLIFF_SPEC), set()
+        for row in tables[CLIFF_ID]["rows"]:
+            cell = dict(zip(tables[CLIFF_ID]["columns"], row))
+            ident = (cell["variant"], cell["family"])
+            seen.add(ident)
+            if ident not in cliff:
+                problems.append(f"table {CLIFF_ID}: row {'/'.join(ident)} has no episodes")
+                continue
+            for c in VERIFIED_CLIFF:
+                checked += 1
+                want = format_value(cliff[ident][c], cfmt[c])
+                if cell[c] != want:
+                    problems.append(f"table {CLIFF_ID}: {'/'.join(ident)} {c} printed {cell[c]}, recomputed {want}")
+        problems += [f"table {CLIFF_ID}: row {'/'.join(i)} recomputed from episodes, not printed"
+                     for i in sorted(set(cliff) - seen)]
+    elif len(episodes) > 1:
+        problems.append(f"report.md has no table with id {CLIFF_ID!r}")
     if FRONTIER_ID not in tables:
         return [f"report.md has no table with id {FRONTIER_ID!r}"]
     fmt = dict(FRONTIER_SPEC)
