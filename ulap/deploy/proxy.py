@@ -9,13 +9,13 @@ closed-loop execution": the first decision calls the VLA, then the fixed accumul
 requested local fraction rho; or App. D's credit scheduler with the embedding risk): at a V
 decision it forwards the observation to the upstream VLA (`RemotePolicy`, or `GrootPolicy` for a
 `groot:tcp://` upstream) and returns its chunk, at an L decision it answers with the trained ULAP
-(ulap/fastpath.py LocalPredictor) from the current views, the state and the executed action
-history. The decision logic is `ulap.jobs.evaluate.HybridController` itself, so a closed-loop run
+(ulap.predictor.local_path.LocalPredictor) from the current views, the state and the executed action
+history. The decision logic is `ulap.control.controllers.HybridController` itself, so a closed-loop run
 through the proxy equals the in-process VLA-ULAP evaluation with the same schedule.
 
 The executed history: the proxy knows every chunk it returned and assumes the client executes the
 first `--executed N` actions of each (default: the whole chunk), so before each decision it holds
-the last H executed actions, zero-padded at the episode start, as ulap/rollout.py builds them.
+the last H executed actions, zero-padded at the episode start, as ulap/control/rollout.py builds them.
 Every returned chunk is clipped to the upstream's declared action bounds (`check_chunk`, what
 the client's actions are in any case) and cut to the common length min(upstream H, ULAP H).
 

@@ -248,76 +248,88 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
     """Re-read the main and real-robot tables from report.md and recompute each derived number from the
     episode rows with ulap.report.verify.recompute (independent of the code that built the tables),
     including that the printed selection is the largest call reduction at >= 95 % retention."""
-    by_label = {c.label: c for c in chains}
-    problems, checked = [], 0
     tables = {t["id"]: t for t in parse_markdown_tables(md_text)}
     if "main" not in tables:
         return ["report.md has no table with id 'main'"]
-    for row in tables["main"]["rows"]:
-        cell = dict(zip(tables["main"]["columns"], row))
+    problems, checked = [], 0
+
+    def check(table_id: str, ident: str, col: str, printed: str, value, fmt: str) -> None:
+        nonlocal checked
+        checked += 1
+        if printed != format_value(value, fmt):
+            problems.append(f"table {table_id}: {ident} {col} printed {printed}, recomputed {format_value(value, fmt)}")
+
+    by_label = {c.label: c for c in chains}
+    for cell in _cells(tables["main"]):
         ch = by_label.get(cell["benchmark"])
         if ch is None:
             problems.append(f"table main: row {cell['benchmark']!r} is no chain of this experiment")
             continue
-        truth = recompute(ch.episodes)
-        family = {e["condition"]: e["family"] for e in ch.episodes}
-        ref = truth.get(("vla_only", "ALL"))
-        want = {"episodes": sum(1 for e in ch.episodes if e["condition"] == "vla_only") or None,
-                "vla_only_success": ref["success_rate"] if ref else None}
-        for fam in ("single", "ensemble"):
-            ok = [(t["call_reduction"], t["success_rate"], c) for (c, task), t in truth.items() if task == "ALL"
-                  and family[c] == fam and t["retention"] is not None and t["retention"] >= RETAIN - 1e-12]
-            c = max(ok)[2] if ok else None
-            want[f"{fam}_condition"] = c or "none >= 95 %"
-            for k, src in (("success", "success_rate"), ("retention", "retention"), ("call_reduction", "call_reduction")):
-                want[f"{fam}_{k}"] = truth[(c, "ALL")][src] if c else None
+        want = _main_truth(ch)
         for col, f in MAIN[2:]:
-            checked += 1
-            if cell[col] != format_value(want[col], f):
-                problems.append(f"table main: {cell['benchmark']} {col} printed {cell[col]}, recomputed "
-                                f"{format_value(want[col], f)}")
-    if "real_robot" in tables:
-        for row in tables["real_robot"]["rows"]:
-            cell = dict(zip(tables["real_robot"]["columns"], row))
-            ch = next((c for c in chains if c.bench["name"] == "so101"
-                       and c.bench.get("eval_placement", "id").upper() == cell["placement"]), None)
-            eps = [e for e in (ch.episodes if ch else []) if e["condition"] == cell["condition"]]
-            ref = [e for e in (ch.episodes if ch else []) if e["condition"] == "vla_only"]
-            if not eps or not ref:
-                problems.append(f"table real_robot: row {cell['placement']}/{cell['condition']} has no episodes")
+            check("main", cell["benchmark"], col, cell[col], want[col], f)
+    for cell in _cells(tables.get("real_robot")):
+        ident = f"{cell['placement']}/{cell['condition']}"
+        ch = next((c for c in chains if c.bench["name"] == "so101"
+                   and c.bench.get("eval_placement", "id").upper() == cell["placement"]), None)
+        want = _real_robot_truth(ch.episodes if ch else [], cell["condition"])
+        if want is None:
+            problems.append(f"table real_robot: row {ident} has no episodes")
+            continue
+        for col, f in REAL_ROBOT[2:7]:
+            check("real_robot", ident, col, cell[col], want[col], f)
+    for cell in _cells(tables.get("longer_scenes")):
+        ch = by_label.get(cell["benchmark"])
+        truth = recompute(ch.episodes) if ch else {}
+        for cond, cols in ((cell["condition"], ("success", "call_reduction")),
+                           (cell["ulap_condition"], ("ulap_success", "ulap_call_reduction"))):
+            if cond == "none":
                 continue
-            wins = [e for e in eps if int(e["success"])]
-            ref_wins = [e for e in ref if int(e["success"])]
-            cps = sum(e["vla_calls"] for e in wins) / len(wins) if wins else None
-            ref_cps = sum(e["vla_calls"] for e in ref_wins) / len(ref_wins) if ref_wins else None
-            want = {"episodes": len(eps), "successes": len(wins), "success_rate": len(wins) / len(eps),
-                    "vla_calls_per_success": cps, "R": 1 - cps / ref_cps if cps is not None and ref_cps else None}
-            for col, f in REAL_ROBOT[2:7]:
-                checked += 1
-                if cell[col] != format_value(want[col], f):
-                    problems.append(f"table real_robot: {cell['placement']}/{cell['condition']} {col} printed "
-                                    f"{cell[col]}, recomputed {format_value(want[col], f)}")
-    if "longer_scenes" in tables:
-        for row in tables["longer_scenes"]["rows"]:
-            cell = dict(zip(tables["longer_scenes"]["columns"], row))
-            ch = by_label.get(cell["benchmark"])
-            truth = recompute(ch.episodes) if ch else {}
-            for cond, cols in ((cell["condition"], ("success", "call_reduction")),
-                               (cell["ulap_condition"], ("ulap_success", "ulap_call_reduction"))):
-                if cond == "none":
-                    continue
-                want = truth.get((cond, "ALL"))
-                if want is None:
-                    problems.append(f"table longer_scenes: {cell['benchmark']}/{cond} has no episodes")
-                    continue
-                for col, src in zip(cols, ("success_rate", "call_reduction")):
-                    checked += 1
-                    if cell[col] != format_value(want[src], "percent:1"):
-                        problems.append(f"table longer_scenes: {cell['benchmark']}/{cond} {col} printed "
-                                        f"{cell[col]}, recomputed {format_value(want[src], 'percent:1')}")
+            want = truth.get((cond, "ALL"))
+            if want is None:
+                problems.append(f"table longer_scenes: {cell['benchmark']}/{cond} has no episodes")
+                continue
+            for col, src in zip(cols, ("success_rate", "call_reduction")):
+                check("longer_scenes", f"{cell['benchmark']}/{cond}", col, cell[col], want[src], "percent:1")
     if not checked:
         problems.append("no derived numbers found to verify in the main table")
     return problems
+
+
+def _cells(table: dict | None) -> list[dict]:
+    """A parsed report table's rows as column -> printed cell (none for an absent table)."""
+    return [dict(zip(table["columns"], row)) for row in table["rows"]] if table else []
+
+
+def _main_truth(ch: Chain) -> dict:
+    """One chain's main-table row recomputed by verify.recompute, the selection included."""
+    truth = recompute(ch.episodes)
+    family = {e["condition"]: e["family"] for e in ch.episodes}
+    ref = truth.get(("vla_only", "ALL"))
+    want = {"episodes": sum(1 for e in ch.episodes if e["condition"] == "vla_only") or None,
+            "vla_only_success": ref["success_rate"] if ref else None}
+    for fam in ("single", "ensemble"):
+        ok = [(t["call_reduction"], t["success_rate"], c) for (c, task), t in truth.items() if task == "ALL"
+              and family[c] == fam and t["retention"] is not None and t["retention"] >= RETAIN - 1e-12]
+        c = max(ok)[2] if ok else None
+        want[f"{fam}_condition"] = c or "none >= 95 %"
+        for k, src in (("success", "success_rate"), ("retention", "retention"), ("call_reduction", "call_reduction")):
+            want[f"{fam}_{k}"] = truth[(c, "ALL")][src] if c else None
+    return want
+
+
+def _real_robot_truth(episodes: list[dict], condition: str) -> dict | None:
+    """A real-robot-table row from the episodes: success, VLA calls per success, R (None: no episodes)."""
+    eps = [e for e in episodes if e["condition"] == condition]
+    ref = [e for e in episodes if e["condition"] == "vla_only"]
+    if not eps or not ref:
+        return None
+    wins = [e for e in eps if int(e["success"])]
+    ref_wins = [e for e in ref if int(e["success"])]
+    cps = sum(e["vla_calls"] for e in wins) / len(wins) if wins else None
+    ref_cps = sum(e["vla_calls"] for e in ref_wins) / len(ref_wins) if ref_wins else None
+    return {"episodes": len(eps), "successes": len(wins), "success_rate": len(wins) / len(eps),
+            "vla_calls_per_success": cps, "R": 1 - cps / ref_cps if cps is not None and ref_cps else None}
 
 
 # ---- the opening screen -----------------------------------------------------------------------

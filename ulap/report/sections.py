@@ -57,16 +57,14 @@ def sections(inp: ReportInputs, manifest: str, policy: str, *, label: str = "", 
     titles start with `label`, table ids with `prefix` (so one report holds several chains), and the
     claims audit comes last unless `claims` is False."""
     out = _chain_sections(inp, manifest, policy)
-    if claims:
-        out.append(claims_section(inp))
-    for sec in out[:len(out) - claims]:
+    for sec in out:
         if label:
             sec["title"] = f"{label}: {sec['title']}"
         for t in sec.get("tables", []):
             t["id"] = prefix + t["id"]
         for f in sec.get("figures", []):
             f["prefix"] = prefix.replace(".", "_")
-    return out
+    return out + [claims_section(inp)] if claims else out
 
 
 def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
@@ -154,12 +152,13 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
                                  [key["replay"]])],
                 "figures": fig(inp, "replay", "Signals vs oracle", [key["figures"], key["replay"]])})
     plan_rows = PLAN.read(inp.file("plan", "plan.csv"))
-    out.append({"title": "Fleet planner (beyond the paper)",
-                "text": (inp.file("plan", "plan.txt").read_text().strip().splitlines() or [""]),
-                "tables": [table("plan", "Example fleet plan", plan_rows,
-                                 [("task", "text"), ("robots", "int"), ("condition", "text"), ("weight", "fixed:3"),
-                                  ("task_success", "percent:1"), ("task_calls_per_s", "fixed:2")],
-                                 [key["plan"]])] if plan_rows else []})
+    if plan_rows:        # a chain without an example fleet ([plan] robots empty) gets no section
+        out.append({"title": "Fleet planner (beyond the paper)",
+                    "text": inp.file("plan", "plan.txt").read_text().strip().splitlines(),
+                    "tables": [table("plan", "Example fleet plan", plan_rows,
+                                     [("task", "text"), ("robots", "int"), ("condition", "text"),
+                                      ("weight", "fixed:3"), ("task_success", "percent:1"),
+                                      ("task_calls_per_s", "fixed:2")], [key["plan"]])]})
     costs = COSTS.read(inp.file("costs", "costs.csv"))
     out.append({"title": "Cost per successful episode",
                 "text": "T = N_V t_V + N_L t_L and E = N_V e_V + N_L e_L per successful episode (paper App. B), "

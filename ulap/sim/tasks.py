@@ -40,8 +40,9 @@ TASKS: dict[str, TaskSpec] = {
                  object_body="cubeA_body_id"),
         TaskSpec("pick_place_can", "put the can into the bottom-right bin", 320, "PickPlaceCan"),
         # dynamic variant for the latency experiment (§4.5): meant for exec horizons <= 8 (the paper
-        # executes 5 of 10); measured teacher success 30/30 at H=16/exec 8, 16/30 with a 3-step VLA
-        # delay, but only ~50 % when all 16 actions of a chunk run open loop
+        # executes 5 of 10); the teacher alone, measured: 30/30 at H=16/exec 8, ~50 % when all 16
+        # actions of a chunk run open loop, and under manifests/latency.toml (10 generated, 5 executed)
+        # 120/120 without delay but 33/100 with the paper's 3-step delay
         TaskSpec("lift_moving", "pick up the sliding red cube", 160, "Lift",
                  object_body="cube_body_id", disturbance=Disturbance()),
     )
