@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
 
-.PHONY: all smoke ablations budget latency act mt50 run test bench status verify clean setup chromium $(STAGES)
+.PHONY: all smoke ablations latency act mt50 run test bench status verify clean setup chromium $(STAGES)
 
 all: $(STAMP)
 	$(ULAP) run --manifest default $(ARGS)
@@ -20,16 +20,12 @@ all: $(STAMP)
 smoke: $(STAMP)
 	$(ULAP) run --manifest smoke $(ARGS)
 
-# Paper App. "Ablation studies" at laptop scale (manifests/ablations.toml; README has its time): the base
-# report plus every variant's evaluate chain and the comparison (reports/ablations/variants.html).
+# Paper App. "Ablation studies" at laptop scale, the 10/30/120-epoch training-budget sweep included
+# (manifests/ablations.toml; README has its time): the base report plus every variant's evaluate chain
+# and the comparison (reports/ablations/variants.html).
 # `$(ULAP) run --manifest ablations` also builds each variant's own replay/plan/costs/figures/report.
 ablations: $(STAMP)
 	$(ULAP) run report variants --manifest ablations $(ARGS)
-
-# The training-budget sweep, 10 / 30 / 120 epochs, on the ablation base (manifests/budget.toml): where the
-# success cliff over the local fraction moves with the budget (reports/budget/variants.html).
-budget: $(STAMP)
-	$(ULAP) run variants --manifest budget $(ARGS)
 
 # Paper §4.5 / App. "LIBERO-Safety x pi0.5": VLA-only vs VLA-ULAP under a 3-step VLA delay, 10 generated /
 # 5 executed, its own 5-from-5 predictor, 100 episodes per condition (manifests/latency.toml; reports/latency/).
