@@ -5,6 +5,7 @@ act.json {"enabled": false}."""
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 
@@ -21,6 +22,7 @@ from ulap.baselines.act.train import (
 )
 from ulap.io.tables import FEATURES, write_csv
 from ulap.jobs.train import examples_for
+from ulap.training.checkpoint import selected_row
 from ulap.training.dataset import compute_stats, member_partitions
 
 
@@ -56,7 +58,7 @@ def run(ctx):
     ctx.mark_volatile("timing.json")
     again = load_act(ctx.out)
     ctx.check("ACT stats from the training partition", compute_stats(ex, part.train).to_dict(), again.stats.to_dict())
-    best = min(trained.curves, key=lambda r: (r["val_l1"], r["epoch"]))
+    best = selected_row(trained.curves, "val_l1")
     ctx.check("ACT selected epoch = argmin validation L1", best["epoch"], again.selected_epoch)
     ctx.count("parameters", parameter_count(again.build_model()))
     size = paper_size_parameters(config.action_dim, config.proprio_dim, config.num_views, config.num_tasks)
@@ -66,4 +68,4 @@ def run(ctx):
     ctx.count("examples/train", len(ex.rows(part.train)))
     ctx.count("examples/val", len(ex.rows(part.val)))
     ctx.count("selected_epoch", again.selected_epoch)
-    ctx.count("val_l1", best["val_l1"])
+    ctx.count("val_l1", best["val_l1"] if math.isfinite(best["val_l1"]) else None)

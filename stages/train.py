@@ -9,7 +9,7 @@ from safetensors.numpy import save_file
 
 from ulap.io.tables import FEATURES, write_csv
 from ulap.jobs.train import examples_for, fit_risk_bank, train_job
-from ulap.training.checkpoint import TIMING_FILE, save_member
+from ulap.training.checkpoint import TIMING_FILE, save_member, selected_row
 from ulap.training.dataset import compute_stats, member_partitions
 
 
@@ -39,12 +39,10 @@ def run(ctx):
         ctx.check(f"member {k} test split fixed", sorted(parts[0].test), sorted(parts[k].test))
         ctx.check(f"member {k} partition sizes", [len(parts[0].train), len(parts[0].val)],
                   [len(parts[k].train), len(parts[k].val)])
-        finite = [r for r in m.curves if math.isfinite(r["val_macro_rmse"])]
-        # no validation episodes (tiny data): the trainer keeps the last epoch
-        best = min(finite, key=lambda r: (r["val_macro_rmse"], r["epoch"])) if finite else m.curves[-1]
+        best = selected_row(m.curves, "val_macro_rmse")
         ctx.check(f"member {k} selected epoch = argmin val macro RMSE", best["epoch"], m.selected_epoch)
         ctx.count(f"member{k}/selected_epoch", m.selected_epoch)
-        ctx.count(f"member{k}/val_macro_rmse", best["val_macro_rmse"] if finite else None)
+        ctx.count(f"member{k}/val_macro_rmse", best["val_macro_rmse"] if math.isfinite(best["val_macro_rmse"]) else None)
     cols = ["member", "epoch", "train_loss", "val_loss", "val_macro_rmse", "lr"]
     write_csv(ctx.out / "curves.csv", cols, [{c: r[c] for c in cols} for r in curves])
 

@@ -2,6 +2,7 @@
 paper-size parameter count, the CVAE loss, a tiny training run, the checkpoint, the condition names, the
 controller in a closed loop, and (slow) the act stage and an evaluate run through the CLI."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from ulap.baselines.conditions import baseline_conditions, check_baseline
 from ulap.control.rollout import run_episode
 from ulap.control.schedulers import FixedScheduler
 from ulap.io.observation import IMAGE, STATE, WRIST_IMAGE
+from ulap.training.checkpoint import selected_row
 from ulap.training.dataset import build_examples, split_episodes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -126,6 +128,24 @@ def toy_examples(n_eps=9, T=24, seed=0):
                     "frame_steps": np.arange(0, T + 1, 2), "features": feats.astype(np.float16),
                     "state": rng.normal(size=(T // 2 + 1, 8)).astype(np.float32), "actions": acts})
     return build_examples(eps, 4, 2)
+
+
+def test_without_validation_episodes_the_last_epoch_is_kept_and_checked_alike():
+    """A tiny chain can leave the validation split empty: the trainer keeps the last epoch and the act
+    stage's check (selected_row) must agree instead of picking epoch 1 from NaN rows."""
+    ex = toy_examples()
+    part = split_episodes(ex.episode_task_map(), 0, (1.0, 0.0, 0.0))
+    assert not part.val
+    c = ACTConfig(**{**config_for("reduced", ex, 3).to_dict(), **TINY})
+    trained = train_act(ex, part, c, ACTTrainConfig(epochs=3, batch_size=8, lr=2e-3, threads=1), ["a", "b", "c"])
+    assert all(math.isnan(r["val_l1"]) for r in trained.curves)
+    assert trained.selected_epoch == selected_row(trained.curves, "val_l1")["epoch"] == 3
+
+
+def test_selected_row_is_the_earliest_lowest_finite_metric():
+    rows = [{"epoch": 1, "m": 0.5}, {"epoch": 2, "m": float("nan")}, {"epoch": 3, "m": 0.2}, {"epoch": 4, "m": 0.2}]
+    assert selected_row(rows, "m")["epoch"] == 3
+    assert selected_row([{"epoch": 1, "m": float("nan")}, {"epoch": 2, "m": float("nan")}], "m")["epoch"] == 2
 
 
 def test_tiny_training_lowers_the_loss_and_selects_on_validation(tmp_path):

@@ -50,6 +50,16 @@ def test_selection_is_the_largest_reduction_at_95_percent_retention():
     assert select(condition_stats(chain(spec=worse).episodes), "single") is None
 
 
+def test_a_full_tie_selects_what_the_baselines_table_selects():
+    from ulap.report.baselines_table import best_ulap
+    tie = dict(SPEC, **{"single_rho0.6": ("single", "0.6", [(1, 5)] * 19 + [(0, 5)])})   # = single_rho0.5
+    st = condition_stats(chain(spec=tie).episodes)
+    summary = [{"condition": c, "family": s["family"], "retention": s["retention"], "success_rate": s["success_rate"],
+                "call_reduction": s["call_reduction"]} for c, s in st.items()]
+    (picked, _), = [b for b in best_ulap(summary) if b[0]["family"] == "single"]
+    assert select(st, "single") == picked["condition"] == "single_rho0.5"
+
+
 def test_main_rows_and_verification_fail_on_a_changed_number(tmp_path):
     ch = chain()
     row = main_rows([ch])[0]

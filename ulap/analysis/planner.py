@@ -25,9 +25,10 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from ulap.analysis.offline.oracle import silence_highs_banner
+from ulap.analysis.summary import RETENTION_BAR
 
 DEFAULT_FAMILIES = ("single", "ensemble")
-DEFAULT_RETENTION = 0.95  # App. B: green band, >= 95 % of the VLA-only success rate
+DEFAULT_RETENTION = RETENTION_BAR  # App. B: the green band
 VLA_ONLY = "vla_only"
 _WEIGHT_EPS = 1e-6  # weights below this (LP tolerance residue) are dropped
 

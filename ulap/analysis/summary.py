@@ -35,6 +35,7 @@ FAMILY_SCHEDULER = {"vla_only": "vla_only", "longer_chunk": "vla_only", "latency
                     "act": "fixed", "sp_vla": None, "rt_cache": None}   # ACT: ULAP's fixed scheduler (App. B)
 ALL = "ALL"
 TOLERANCE = 1e-12
+RETENTION_BAR = 0.95   # the paper's green band: >= 95 % of VLA-only success retained (§4.1, App. B)
 _INTS = ("success", "steps", "vla_calls", "local_calls", "decisions", "infra_failure", "risk_evals")
 _OPTIONAL_INTS = ("members", "delay_steps", "exec_horizon", "seed")
 _META = ("family", "rho", "members", "delay_steps", "exec_horizon")

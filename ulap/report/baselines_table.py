@@ -9,12 +9,13 @@ from __future__ import annotations
 from typing import Iterable, Mapping
 
 from ulap.analysis.comparison_costs import LOCAL_PATH
+from ulap.analysis.summary import RETENTION_BAR
 
 COLUMNS = ["condition", "family", "task", "selection", "episodes", "successes", "success_rate", "retention",
            "call_reduction", "profile", "time_per_success_s", "speedup"]
 ULAP_FAMILIES = ("single", "ensemble", "risk", "risk_ensemble")
 BASELINE_FAMILIES = ("act", "sp_vla", "rt_cache")   # prior methods, every setting listed (paper §4.2)
-RETENTION = 0.95   # paper: the green band, >= 95 % retention
+RETENTION = RETENTION_BAR
 
 
 def _num(value):

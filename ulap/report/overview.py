@@ -11,11 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from fractions import Fraction
 
+from ulap.analysis.summary import RETENTION_BAR
 from ulap.report.render import format_value, parse_markdown_tables
 from ulap.report.sections import table
 from ulap.report.verify import recompute
 
-RETAIN = 0.95          # paper: the green band, ">= 95 % success-rate retention"
+RETAIN = RETENTION_BAR
 REPRODUCED, NOT_REPRODUCED, NOT_TESTABLE = "reproduced", "not reproduced", "not testable here"
 REAL_ROBOT_RHO = Fraction(3, 4)   # paper App. "Real robot": requested local fraction 0.75
 REAL_ROBOT_PROFILE = "paper_groot_a6000_jetson"
@@ -70,11 +71,12 @@ def condition_stats(episodes: list[dict]) -> dict[str, dict]:
 
 def select(stats: dict[str, dict], family: str) -> str | None:
     """The selected point of a family (paper §4.1 reports it so): the condition with the largest call
-    reduction among those retaining >= 95 % of VLA-only success; ties by success. None if none does."""
-    ok = [(s["call_reduction"], s["success_rate"], c) for c, s in stats.items()
+    reduction among those retaining >= 95 % of VLA-only success; ties by success, then the smaller
+    condition name, as the baselines table's `best_ulap`. None if none does."""
+    ok = [(-s["call_reduction"], -s["success_rate"], c) for c, s in stats.items()
           if s["family"] == family and s["retention"] is not None and s["call_reduction"] is not None
           and s["retention"] >= RETAIN - 1e-12]
-    return max(ok)[2] if ok else None
+    return min(ok)[2] if ok else None
 
 
 MAIN = [("benchmark", "text"), ("base_policy", "text"), ("episodes", "int"), ("vla_only_success", "percent:1")] + [
@@ -309,9 +311,10 @@ def _main_truth(ch: Chain) -> dict:
     want = {"episodes": sum(1 for e in ch.episodes if e["condition"] == "vla_only") or None,
             "vla_only_success": ref["success_rate"] if ref else None}
     for fam in ("single", "ensemble"):
-        ok = [(t["call_reduction"], t["success_rate"], c) for (c, task), t in truth.items() if task == "ALL"
-              and family[c] == fam and t["retention"] is not None and t["retention"] >= RETAIN - 1e-12]
-        c = max(ok)[2] if ok else None
+        ok = [(-t["call_reduction"], -t["success_rate"], c) for (c, task), t in truth.items() if task == "ALL"
+              and family[c] == fam and t["retention"] is not None and t["call_reduction"] is not None
+              and t["retention"] >= RETAIN - 1e-12]
+        c = min(ok)[2] if ok else None
         want[f"{fam}_condition"] = c or "none >= 95 %"
         for k, src in (("success", "success_rate"), ("retention", "retention"), ("call_reduction", "call_reduction")):
             want[f"{fam}_{k}"] = truth[(c, "ALL")][src] if c else None

@@ -16,14 +16,14 @@ from fractions import Fraction
 from typing import Iterable, Mapping
 
 from ulap.analysis.stats import discordant_counts, holm, mcnemar_exact
-from ulap.analysis.summary import parse_episode
+from ulap.analysis.summary import RETENTION_BAR, parse_episode
 from ulap.control.schedulers import format_fraction
 from ulap.io.tables import Table
 from ulap.report.render import format_value, parse_markdown_tables
 
 FAMILIES = ("single", "ensemble")
 ALPHA = 0.05
-RETAINED = Fraction(95, 100)     # the paper's retention bar (>= 95 % of VLA-only success, §4.1)
+RETAINED = Fraction(str(RETENTION_BAR))     # exactly 95/100
 FRONTIER_ID, FINDINGS_ID, CLIFF_ID = "variants_frontier", "variants_findings", "variants_cliff"
 
 # Ablation topics, each one comparison figure (paper App. "Ablation studies": input ablations, token

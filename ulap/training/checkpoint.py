@@ -3,6 +3,7 @@ selection, partition) + curves.csv. Loading checks every tensor against the conf
 from __future__ import annotations
 
 import csv
+import math
 import hashlib
 import io
 import json
@@ -125,3 +126,11 @@ def load_member(directory, expected: ULAPConfig | None = None) -> TrainedMember:
                          selected_epoch=int(meta.get("selected_epoch", 0)),
                          partition=Partition.from_dict(part) if part else None,
                          train_config=meta.get("train_config") or {})
+
+
+def selected_row(curves: list[dict], metric: str) -> dict:
+    """The epoch validation selects (App. B: "validation selects the checkpoint"): the row with the lowest
+    finite `metric`, the earliest on ties; the last row when no epoch has a finite one (no validation
+    episodes in a tiny run), which is what the trainers keep then."""
+    finite = [r for r in curves if math.isfinite(r[metric])]
+    return min(finite, key=lambda r: (r[metric], r["epoch"])) if finite else curves[-1]
