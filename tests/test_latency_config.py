@@ -95,3 +95,16 @@ def test_report_prints_paper_beside_ours_with_a_plain_verdict(ok, p, verdict):
     (ours,) = [r for r in out["rows"] if r["source"] == "ours"]
     assert ours["gain_pp"] == pytest.approx(ok - 50) and ours["call_reduction"] == 0.512 and ours["mcnemar_p"] == p
     assert verdict in out["text"] and f"{ok - 50:+.1f} pp" in out["text"] and "51.2 %" in out["text"]
+    assert "(paper: +11.0 and +15.5 pp)" in out["text"] and "(paper: 51.8 % and 52.5 %)" in out["text"]
+
+
+def test_latency_rows_pair_on_the_exact_delay_and_survive_a_missing_p_value():
+    """k3 pairs with k3 only (a suffix match would pair k3 with k13), and an empty mcnemar_p reads as None."""
+    from ulap.report.sections import _latency_vs_paper
+
+    lat = [_row("latency_vla_only_k13", "latency_vla_only", 100, 10, 0.0),
+           _row("latency_vla_only_k3", "latency_vla_only", 100, 50, 0.0),
+           _row("latency_ulap_rho0.5_k3", "latency_ulap", 100, 60, 0.5, None)]
+    out = _latency_vs_paper(lat)
+    (ours,) = [r for r in out["rows"] if r["source"] == "ours"]
+    assert ours["vla_only"] == 0.5 and "exact McNemar p = n/a" in out["text"] and "not established here" in out["text"]

@@ -148,14 +148,20 @@ def longer_rows(chains: list[Chain]) -> list[dict]:
         for c, s in st.items():
             if s["family"] != "longer_chunk" or s["call_reduction"] is None:
                 continue
-            match = sorted((u["call_reduction"], u2) for u2, u in st.items() if u["family"] == "single"
-                           and u["call_reduction"] is not None and u["call_reduction"] >= s["call_reduction"])
-            m = match[0][1] if match else None
+            m = _matched_single(st, s["call_reduction"])
             rows.append({"benchmark": ch.label, "scenes": "disturbed" if ch.bench.get("disturbances") else "static",
                          "condition": c, "success": s["success_rate"], "call_reduction": s["call_reduction"],
                          "ulap_condition": m or "none", "ulap_success": st[m]["success_rate"] if m else None,
                          "ulap_call_reduction": st[m]["call_reduction"] if m else None})
     return rows
+
+
+def _matched_single(st: dict[str, dict], call_reduction: float) -> str | None:
+    """The single-predictor condition with the smallest call reduction >= `call_reduction` (App. F's
+    matched comparison); None if every one removes fewer calls."""
+    match = sorted((u["call_reduction"], c) for c, u in st.items() if u["family"] == "single"
+                   and u["call_reduction"] is not None and u["call_reduction"] >= call_reduction)
+    return match[0][1] if match else None
 
 
 # ---- the paper's findings beside ours ----------------------------------------------------------
@@ -166,82 +172,105 @@ def _pct(x) -> str:
     return format_value(x, "percent:1")
 
 
+# the paper's numbers the findings compare with
+PAPER_MIN_REDUCTION = 0.453       # §4.1: 45.3-77.3 % fewer VLA calls at >= 95 % retention, lowest benchmark
+PAPER_RETENTION = "95.0-98.5 % retention at 45.3-77.3 % fewer calls (four benchmarks)"
+PAPER_ENSEMBLE = "mean +0.99 pp (GR00T), +0.68 pp (VLA-JEPA)"        # §4.1, over nine fractions
+PAPER_LONGER = "VLA-ULAP above every H' at matched call reduction (App. F)"
+PAPER_DOMINANCE = "higher success at every speedup (LIBERO x VLA-JEPA)"   # Fig. jepa-spvla
+PAPER_LATENCY_GAIN = "+11.0 / +15.5 pp (LIBERO-Safety, two tasks)"       # §4.5, Table ulap-safety
+PAPER_REAL_ROBOT = "R = 70.3 % / 71.9 % (ping-pong / glue-stick), more successes than GR00T-only"   # §4.6
+ALPHA = 0.05
+
+
+def _finding(finding: str, benchmark: str, paper: str, ours: str, reproduced: bool | None) -> dict:
+    status = NOT_TESTABLE if reproduced is None else REPRODUCED if reproduced else NOT_REPRODUCED
+    return {"finding": finding, "benchmark": benchmark, "paper": paper, "ours": ours, "status": status}
+
+
+def _retention_finding(ch: Chain, st: dict) -> dict:
+    best = [(st[c]["call_reduction"], fam, c) for fam in ("single", "ensemble") if (c := select(st, fam))]
+    if not best:
+        return _finding(">= 95 % retention with >= 45 % fewer VLA calls", ch.label, PAPER_RETENTION,
+                        "no fraction keeps >= 95 % retention", False)
+    cr, _, c = max(best)
+    return _finding(">= 95 % retention with >= 45 % fewer VLA calls", ch.label, PAPER_RETENTION,
+                    f"{c}: {_pct(st[c]['retention'])} retention at {_pct(cr)} fewer calls", cr >= PAPER_MIN_REDUCTION)
+
+
+def _ensemble_finding(ch: Chain) -> dict | None:
+    pairs = [r for r in ch.compare if r["task"] == "ALL" and (r["family_a"], r["family_b"]) == ("single", "ensemble")]
+    if not pairs:
+        return None
+    gains = [(r["successes_b"] - r["successes_a"]) / r["episodes"] for r in pairs]
+    mean = sum(gains) / len(gains)
+    low_p = min(r["holm_p"] for r in pairs if r["holm_p"] is not None)
+    return _finding("the ensemble adds success on average across fractions", ch.label, PAPER_ENSEMBLE,
+                    f"mean {format_value(mean, 'pp:2')} over {len(gains)} fractions (min Holm p {low_p:.2g})", mean > 0)
+
+
+def _longer_finding(ch: Chain, st: dict) -> dict | None:
+    if not ch.longer:
+        return None
+    h = max(ch.longer, key=lambda r: r["exec_horizon"])
+    c = _matched_single(st, h["call_reduction"])
+    if c is None:
+        return None
+    scenes = " (disturbed scenes)" if ch.bench.get("disturbances") else " (static scenes)"
+    return _finding("local prediction beats longer open-loop chunks", ch.label, PAPER_LONGER,
+                    f"{c} {_pct(st[c]['success_rate'])} at {_pct(st[c]['call_reduction'])} vs H'={h['exec_horizon']} "
+                    f"{_pct(h['success_rate'])} at {_pct(h['call_reduction'])}{scenes}",
+                    st[c]["success_rate"] > h["success_rate"])
+
+
+def _dominance_finding(ch: Chain, st: dict) -> dict | None:
+    base = [(c, s) for c, s in st.items() if s["family"] in ("sp_vla", "rt_cache") and s["call_reduction"] is not None]
+    if not base:
+        return None
+    ulap = [s for s in st.values() if s["family"] in ("single", "ensemble") and s["call_reduction"] is not None]
+    beaten = [c for c, b in base if not any(u["call_reduction"] >= b["call_reduction"]
+                                            and u["success_rate"] >= b["success_rate"] for u in ulap)]
+    return _finding("VLA-ULAP dominates SP-VLA and RT-Cache", ch.label, PAPER_DOMINANCE,
+                    f"dominated: all {len(base)}" if not beaten else "not dominated: " + ", ".join(beaten), not beaten)
+
+
+def _latency_finding(ch: Chain, lat: list[dict]) -> dict | None:
+    ulap = [r for r in lat if r["condition"].startswith("latency_ulap")]
+    vla = [r for r in lat if r["condition"].startswith("latency_vla_only")]
+    if not (ulap and vla):
+        return None
+    gain, p = ulap[0]["success_rate"] - vla[0]["success_rate"], ulap[0]["mcnemar_p"]
+    ours = format_value(gain, "pp:1") + (f" (exact McNemar p {p:.2g})" if p is not None else "")
+    return _finding("under VLA delay, VLA-ULAP raises success", ch.label, PAPER_LATENCY_GAIN, ours,
+                    gain > 0 and p is not None and p < ALPHA)
+
+
+def _real_robot_findings(chains: list[Chain]) -> list[dict]:
+    robot, out = real_robot_rows(chains), []
+    for r in (r for r in robot if r["condition"].startswith("ensemble")):
+        ref = next(x for x in robot if x["chain"] == r["chain"] and x["condition"] == "vla_only")
+        kept = bool(ref["success_rate"]) and r["success_rate"] / ref["success_rate"] >= RETAIN - 1e-12
+        out.append(_finding("real-robot protocol: rho 0.75 ensemble keeps success, R ~ 70 %",
+                            f"so101 ({r['placement']})", PAPER_REAL_ROBOT,
+                            f"{r['successes']}/{r['episodes']} vs VLA-only {ref['successes']}/{ref['episodes']}, "
+                            f"R = {_pct(r['R'])}", kept))
+    return out
+
+
 def findings(chains: list[Chain], latency_rows: dict[str, list[dict]] | None = None) -> list[dict]:
+    """The paper's findings beside this run's, per chain, each reproduced / not reproduced / not testable."""
+    latency_rows = latency_rows or {}
     out = []
     for ch in chains:
         st = condition_stats(ch.episodes)
-        # paper §4.1: >= 95 % retention with 45.3-77.3 % fewer VLA calls on every benchmark
-        best = [(st[c]["call_reduction"], fam, c) for fam in ("single", "ensemble") if (c := select(st, fam))]
-        if best:
-            cr, fam, c = max(best)
-            ours = f"{c}: {_pct(st[c]['retention'])} retention at {_pct(cr)} fewer calls"
-            status = REPRODUCED if cr >= 0.453 else NOT_REPRODUCED
-        else:
-            ours, status = "no fraction keeps >= 95 % retention", NOT_REPRODUCED
-        out.append({"finding": ">= 95 % retention with >= 45 % fewer VLA calls", "benchmark": ch.label,
-                    "paper": "95.0-98.5 % retention at 45.3-77.3 % fewer calls (four benchmarks)",
-                    "ours": ours, "status": status})
-        # paper §4.1: ensembling adds success at high fractions (mean gain 0.68-0.99 pp over nine fractions)
-        pairs = [r for r in ch.compare if r["task"] == "ALL" and (r["family_a"], r["family_b"]) == ("single", "ensemble")]
-        if pairs:
-            gains = [(r["successes_b"] - r["successes_a"]) / r["episodes"] for r in pairs]
-            mean = sum(gains) / len(gains)
-            low_p = min(r["holm_p"] for r in pairs if r["holm_p"] is not None)
-            out.append({"finding": "the ensemble adds success on average across fractions", "benchmark": ch.label,
-                        "paper": "mean +0.99 pp (GR00T), +0.68 pp (VLA-JEPA)",
-                        "ours": f"mean {format_value(mean, 'pp:2')} over {len(gains)} fractions (min Holm p {low_p:.2g})",
-                        "status": REPRODUCED if mean > 0 else NOT_REPRODUCED})
-        # paper App. F: fresh local predictions beat longer open-loop chunks at matched call reduction
-        if ch.longer:
-            h = max(ch.longer, key=lambda r: r["exec_horizon"])
-            match = sorted((s["call_reduction"], c) for c, s in st.items() if s["family"] == "single"
-                           and s["call_reduction"] is not None and s["call_reduction"] >= h["call_reduction"])
-            if match:
-                c = match[0][1]
-                better = st[c]["success_rate"] > h["success_rate"]
-                out.append({"finding": "local prediction beats longer open-loop chunks", "benchmark": ch.label,
-                            "paper": "VLA-ULAP above every H' at matched call reduction (App. F)",
-                            "ours": f"{c} {_pct(st[c]['success_rate'])} at {_pct(st[c]['call_reduction'])} vs "
-                                    f"H'={h['exec_horizon']} {_pct(h['success_rate'])} at {_pct(h['call_reduction'])}"
-                                    + (" (disturbed scenes)" if ch.bench.get("disturbances") else " (static scenes)"),
-                            "status": REPRODUCED if better else NOT_REPRODUCED})
-        # paper Fig. jepa-spvla: VLA-ULAP dominates SP-VLA and standalone RT-Cache
-        base = [(c, s) for c, s in st.items() if s["family"] in ("sp_vla", "rt_cache") and s["call_reduction"] is not None]
-        if base:
-            ulap = [s for s in st.values() if s["family"] in ("single", "ensemble") and s["call_reduction"] is not None]
-            beaten = [c for c, b in base if not any(u["call_reduction"] >= b["call_reduction"]
-                                                    and u["success_rate"] >= b["success_rate"] for u in ulap)]
-            out.append({"finding": "VLA-ULAP dominates SP-VLA and RT-Cache", "benchmark": ch.label,
-                        "paper": "higher success at every speedup (LIBERO x VLA-JEPA)",
-                        "ours": "dominated: all " + str(len(base)) if not beaten else "not dominated: " + ", ".join(beaten),
-                        "status": REPRODUCED if not beaten else NOT_REPRODUCED})
-        lat = (latency_rows or {}).get(ch.name) or []
-        if lat:
-            ulap = [r for r in lat if r["condition"].startswith("latency_ulap")]
-            vla = [r for r in lat if r["condition"].startswith("latency_vla_only")]
-            if ulap and vla:
-                gain = ulap[0]["success_rate"] - vla[0]["success_rate"]
-                p = ulap[0]["mcnemar_p"]
-                out.append({"finding": "under VLA delay, VLA-ULAP raises success", "benchmark": ch.label,
-                            "paper": "+11.0 / +15.5 pp (LIBERO-Safety, two tasks)",
-                            "ours": f"{format_value(gain, 'pp:1')} (exact McNemar p {p:.2g})" if p is not None
-                                    else format_value(gain, "pp:1"),
-                            "status": REPRODUCED if gain > 0 and p is not None and p < 0.05 else NOT_REPRODUCED})
-    robot = real_robot_rows(chains)
-    for r in robot:
-        if r["condition"].startswith("ensemble"):
-            ref = next(x for x in robot if x["chain"] == r["chain"] and x["condition"] == "vla_only")
-            kept = ref["success_rate"] and r["success_rate"] / ref["success_rate"] >= RETAIN - 1e-12
-            out.append({"finding": "real-robot protocol: rho 0.75 ensemble keeps success, R ~ 70 %",
-                        "benchmark": f"so101 ({r['placement']})",
-                        "paper": "R = 70.3 % / 71.9 % (ping-pong / glue-stick), more successes than GR00T-only",
-                        "ours": f"{r['successes']}/{r['episodes']} vs VLA-only {ref['successes']}/{ref['episodes']}, "
-                                f"R = {_pct(r['R'])}", "status": REPRODUCED if kept else NOT_REPRODUCED})
-    if not any(lat for lat in (latency_rows or {}).values()):
-        out.append({"finding": "under VLA delay, VLA-ULAP raises success", "benchmark": "-",
-                    "paper": "+11.0 / +15.5 pp (LIBERO-Safety)",
-                    "ours": "no latency-aware runs in this manifest (they need a 5-from-5 predictor: make latency)",
-                    "status": NOT_TESTABLE})
+        out += [f for f in (_retention_finding(ch, st), _ensemble_finding(ch), _longer_finding(ch, st),
+                            _dominance_finding(ch, st), _latency_finding(ch, latency_rows.get(ch.name) or []))
+                if f is not None]
+    out += _real_robot_findings(chains)
+    if not any(latency_rows.values()):
+        out.append(_finding("under VLA delay, VLA-ULAP raises success", "-", PAPER_LATENCY_GAIN,
+                            "no latency-aware runs in this manifest (they need a 5-from-5 predictor: make latency)",
+                            None))
     return out
 
 

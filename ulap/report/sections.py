@@ -233,23 +233,29 @@ def _latency_vs_paper(lat: list[dict]) -> dict:
     spec = [("source", "text"), ("task", "text"), ("vla_only", "percent:1"), ("vla_ulap", "percent:1"),
             ("gain_pp", "fixed:1"), ("call_reduction", "percent:1"), ("mcnemar_p", "sci:2")]
     rows = [{"source": "paper", "task": t, "vla_only": a / n, "vla_ulap": b / n, "gain_pp": 100 * (b - a) / n,
-             "call_reduction": red, "mcnemar_p": ""} for t, a, b, n, red in PAPER_LATENCY]
+             "call_reduction": red, "mcnemar_p": None} for t, a, b, n, red in PAPER_LATENCY]
     base = {r["condition"]: r for r in lat if r["family"] == "latency_vla_only"}
+    paper_gain = " and ".join(f"{100 * (b - a) / n:+.1f}" for _, a, b, n, _ in PAPER_LATENCY)
+    paper_red = " and ".join(f"{100 * red:.1f} %" for *_, red in PAPER_LATENCY)
     texts = []
     for r in (r for r in lat if r["family"] == "latency_ulap"):
-        ref = next(b for b in base.values() if b["condition"].endswith(r["condition"].rsplit("_", 1)[-1]))
+        # latency_ulap_rho<r>_k<d> pairs with latency_vla_only_k<d> (ulap.control.conditions)
+        ref = base["latency_vla_only_" + r["condition"].rsplit("_", 1)[-1]]
         gain = 100 * (r["success_rate"] - ref["success_rate"])
         rows.append({"source": "ours", "task": r["condition"], "vla_only": ref["success_rate"],
                      "vla_ulap": r["success_rate"], "gain_pp": gain, "call_reduction": r["call_reduction"],
                      "mcnemar_p": r["mcnemar_p"]})
         p = r["mcnemar_p"]
-        sig = p != "" and p < 0.05
-        verdict = ("a significant gain, in the paper's direction" if gain > 0 and sig else
-                   f"a gain in the paper's direction, not significant at 0.05 with {r['episodes']} paired episodes: "
-                   "not established here" if gain > 0 else "no gain: the paper's result is not reproduced here")
+        if gain <= 0:
+            verdict = "no gain: the paper's result is not reproduced here"
+        elif p is not None and p < 0.05:
+            verdict = "a significant gain, in the paper's direction"
+        else:
+            verdict = (f"a gain in the paper's direction, not significant at 0.05 with {r['episodes']} paired "
+                       "episodes: not established here")
         texts.append(f"{r['condition']}: VLA-ULAP {r['successes']}/{r['episodes']} vs VLA-only {ref['successes']}/"
-                     f"{ref['episodes']} under delay, {gain:+.1f} pp (paper: +11.0 and +15.5 pp), VLA-call reduction "
-                     f"{100 * r['call_reduction']:.1f} % (paper: 51.8 % and 52.5 %), exact McNemar p = "
-                     f"{'n/a' if p == '' else f'{p:.3g}'}: {verdict}.")
+                     f"{ref['episodes']} under delay, {gain:+.1f} pp (paper: {paper_gain} pp), VLA-call reduction "
+                     f"{100 * r['call_reduction']:.1f} % (paper: {paper_red}), exact McNemar p = "
+                     f"{'n/a' if p is None else f'{p:.3g}'}: {verdict}.")
     return {"rows": rows, "spec": spec, "text": " ".join(texts)}
 
