@@ -69,8 +69,8 @@ $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.txt
-	$(PY) -m pip install -q --no-deps openpi-client==0.1.2   # test-only; declares numpy<2 but works (FACTS.md)
-	$(PY) -m pip install -q --no-deps metaworld==3.1.1       # declares mujoco==3.3.0, runs on 3.9.0 (FACTS.md)
+	$(PY) -m pip install -q --no-deps openpi-client==0.1.2   # test-only; declares numpy<2 but works on numpy 2 (measured)
+	$(PY) -m pip install -q --no-deps metaworld==3.1.1       # declares mujoco==3.3.0, runs on 3.9.0 (measured)
 	$(PY) -m pip install -q --no-deps -e .
 	touch $(STAMP)
 

@@ -63,11 +63,11 @@ def export_report(artifact: Path, reports: Path) -> None:
 
 
 VARIANTS_EXPORT = {"index.html": "variants.html", "report.md": "variants.md", "variants.csv": "variants.csv",
-                   "variants_findings.csv": "variants_findings.csv"}
+                   "variants_findings.csv": "variants_findings.csv", "variants_cliff.csv": "variants_cliff.csv"}
 
 
 def export_variants(artifact: Path, reports: Path) -> None:
-    """reports/<manifest>/variants.html, variants.md, the two tables and figures/variants_* beside the main
+    """reports/<manifest>/variants.html, variants.md, the three tables and figures/variants_* beside the main
     report (whose index.html and report.md they must not replace)."""
     reports.mkdir(parents=True, exist_ok=True)
     for src, dst in VARIANTS_EXPORT.items():

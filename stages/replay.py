@@ -21,6 +21,12 @@ def run(ctx):
     p, H = ctx.params["replay"], ctx.params["benchmark"]["chunk_length"]
     train, feats, col = ctx.input("train"), ctx.input("encode"), ctx.input("collect")
     info = json.loads(train.file("train.json").read_text())
+    if all(t in ctx.params["benchmark"]["exec_horizon"] for t in info["tasks"]):   # e.g. manifests/latency.toml
+        # no task decides every H steps: nothing to replay against the fixed schedule
+        REPLAY.write(ctx.out / "replay.csv", [])
+        REPLAY_DETAILS.write(ctx.out / "replay_details.csv", [])
+        ctx.count("test_trajectories", 0)
+        return
     member = load_member(train.path / "members" / "0")
     ctx.require("embedding-risk bank trained", "risk.json" in train.files,
                 "train has no embedding-risk bank (no validation episodes): raise collect.attempts")
@@ -41,11 +47,6 @@ def run(ctx):
                           row["init_id"], layout=layout)
         if traj is not None:
             sets[split].append(traj)
-    if all(t in ctx.params["benchmark"]["exec_horizon"] for t in info["tasks"]):   # e.g. manifests/latency.toml
-        REPLAY.write(ctx.out / "replay.csv", [])
-        REPLAY_DETAILS.write(ctx.out / "replay_details.csv", [])
-        ctx.count("test_trajectories", 0)
-        return
     ctx.require("test trajectories", bool(sets["test"]) and bool(sets["val"]),
                 f"need test and validation trajectories with >= 2 decisions, got {len(sets['test'])} and "
                 f"{len(sets['val'])}")

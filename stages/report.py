@@ -19,7 +19,6 @@ from ulap.report.render import parse_markdown_tables, render_report
 from ulap.report.sections import claims_section, sections
 from ulap.report.verify import verify
 
-CHAIN = ("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures")
 
 
 class _Inputs:

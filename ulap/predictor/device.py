@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import torch
 
-DEVICES = ("auto", "cpu", "cuda[:N]")
-
-
 class DeviceError(ValueError):
     """An unknown or unavailable device (one line)."""
 

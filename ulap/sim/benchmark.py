@@ -121,7 +121,7 @@ class SceneRenderer(CameraRenderer):
         super().__init__(model, size, settings)
         for i, on in enumerate(geomgroups):
             self._opt.geomgroup[i] = int(on)
-        # a shadow-casting light costs ~40 ms per frame on llvmpipe (FACTS.md, Rendering)
+        # a shadow-casting light costs ~40 ms per frame on llvmpipe (measured)
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(shadows)
         self.rotate180 = frozenset(rotate180)
 
@@ -198,7 +198,7 @@ class BenchmarkEnv(abc.ABC):
     action: ActionLayout
     state_dim: int                   # STATE (proprioception) length
     control_hz: float
-    render_settings: RenderSettings  # fast offscreen settings (FACTS.md, Rendering)
+    render_settings: RenderSettings  # fast offscreen settings (ulap/sim/render.py)
     placements: tuple[str, ...] = (DEFAULT_PLACEMENT,)
 
     def __init__(self, disturbances: Disturbances | None = None):

@@ -9,7 +9,7 @@ of earlier episodes in the same env.
 
 Physics (see PhysicsSettings): 20 Hz control as in robosuite; the MuJoCo timestep defaults to
 0.005 s (10 substeps per control step) instead of robosuite's 0.002 s, which is ~3x faster
-(FACTS.md) and keeps the scripted teachers' success above 90 % (measured, see tests/report).
+(measured) and keeps the scripted teachers' success above 90 % (measured, see tests/report).
 """
 from __future__ import annotations
 

@@ -16,12 +16,12 @@ action (xyz mocap delta of 1 cm per unit, gripper +1 closes), 500-step limit as 
 Teacher (ulap/policies/benchmark_teachers.py): MetaWorld's reactive scripted expert
 (metaworld.policies.ENV_POLICY_MAP) made a chunked, open-loop one: `snapshot()` saves the full
 state (a copy of MjData, which holds the mjSTATE_INTEGRATION state, plus the env's Python-side
-episode state), the expert runs H steps forward, `restore()` brings the state back (FACTS.md:
+episode state), the expert runs H steps forward, `restore()` brings the state back (measured:
 196/200 over all 50 tasks at H=16).
 
 Cameras: `corner` (primary) and `gripperPOV` (wrist) at 224x224. `corner` is mounted upside down
 in MetaWorld's XML (its up axis points down, xyz_base.xml), so its frames are turned 180°.
-Rendering uses the fast settings of FACTS.md (offsamples 0, buffer = image size, reflection off)
+Rendering uses the fast settings of ulap/sim/render.py (offsamples 0, buffer = image size, reflection off)
 and shadows off (the scene's shadow-casting light costs ~100 ms per frame on llvmpipe here).
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Offscreen camera rendering for SimEnv with the fast settings measured in ../shared/FACTS.md.
+"""Offscreen camera rendering for SimEnv with fast settings measured on a llvmpipe (software GL) machine.
 
 Fast: no multisampling (offsamples 0), offscreen buffer = image size, reflections off, the robot
 pedestal's 33k-face mesh hidden (it sits mostly behind the table in both cameras). The GL
@@ -116,7 +116,7 @@ class CameraRenderer:
         """One upright RGB frame of `camera` for the current `data` (after mj_forward/step)."""
         if self._con is None:
             raise RuntimeError("render: renderer was closed")
-        self._gl.make_current()  # FACTS: robosuite's render never does; frames go silently bad
+        self._gl.make_current()  # robosuite's render never does; frames go silently bad
         self._cam.fixedcamid = self.camera_id(camera)
         mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)

@@ -5,7 +5,7 @@ Task: move the cube onto the goal spot; success is the env's own test (carried, 
 [0, 1] (0 closes), position deltas in metres of `action_scale` per unit.
 
 Episode length. As shipped (10 Hz, action_scale = DEFAULT_ACTION_SCALE = 0.025 m) the scripted
-controller finishes in ~48 steps, 3 decisions at H = 16 (FACTS.md). The paper's schedules need
+controller finishes in ~48 steps, 3 decisions at H = 16 (measured). The paper's schedules need
 many chunk boundaries per episode, so the arm moves slower: the shipped 10 Hz control rate, and
 both the env and the controller use action_scale = SPEED x DEFAULT_ACTION_SCALE (SPEED = 0.18:
 4.5 mm per unit per step). Measured here (20 episodes each, H = 16, chunked open loop): 171-218
@@ -291,7 +291,7 @@ class SO101Env(MujocoBenchmarkEnv):
 
     # ---- the shipped scripted controller (the teacher, ulap/policies/benchmark_teachers.py)
     def scripted_controller(self) -> PickPlaceController:
-        """PickPlaceController built with this env's action scale (as the env and FACTS.md require)."""
+        """PickPlaceController built with this env's action scale (with the env's own scale of 1.0 the controller fails every episode)."""
         return PickPlaceController(action_scale=self.action.position_scale_m)
 
     def was_carried(self) -> bool:

@@ -3,7 +3,7 @@
 Smooth-L1 (beta 1) on training-set-standardized actions; AdamW (lr 6e-4, weight decay 0.05 on all
 parameters); batch 96; linear warmup then cosine decay per step (8 warmup epochs of 120 in the paper,
 proportional here); device "auto" trains on CUDA when available (bf16 autocast, as the paper) and
-otherwise on the CPU in FP32 (bf16 is ~9x slower there, FACTS.md); the device used is recorded in the
+otherwise on the CPU in FP32 (bf16 autocast measured ~9x slower on a CPU without native bf16); the device used is recorded in the
 member's train_config ("cpu" on a CPU-only machine, so those checkpoints keep their bytes);
 checkpoint selection by validation macro-task standardized RMSE, without refitting.
 """
@@ -128,7 +128,7 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
         device = resolve_device(tc.device)
     except DeviceError as exc:
         raise TrainingError(str(exc)) from None
-    use_bf16 = device.startswith("cuda")                   # bf16 autocast only on CUDA (FACTS.md)
+    use_bf16 = device.startswith("cuda")                   # bf16 autocast only on CUDA (App. B)
     steps_per_epoch = math.ceil(len(train_rows) / tc.batch_size)
     total_steps = steps_per_epoch * tc.epochs
     warmup_steps = max(1, round(tc.resolved_warmup() * steps_per_epoch))

@@ -10,7 +10,7 @@ VLA call comes within G decisions: after an early call the balance is at least q
 credits force a regular call; after a regular call the balance is >= 0 and ceil(q / a) <= G decisions
 suffice. So its schedules never contain G consecutive local decisions, and that is the constraint here:
 every window of G consecutive decisions holds at least one VLA call. At rho = 1 there is no gap limit.
-Solved exactly as a mixed-integer program with cvxpy + HiGHS (FACTS.md: bundled with cvxpy 1.9.3).
+Solved exactly as a mixed-integer program with cvxpy + HiGHS (HiGHS ships with cvxpy 1.9.3).
 """
 from __future__ import annotations
 
