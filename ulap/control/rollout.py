@@ -51,8 +51,13 @@ class Controller(Protocol):
 
     def decide(self, decision: int, obs: dict, history: np.ndarray) -> tuple[np.ndarray, str]: ...
 
-    # needed only with vla_delay_steps > 0: 'V' / 'L' of a decision before it is decided (idempotent)
-    # def planned_source(self, decision: int) -> str | None: ...
+
+class PlannedController(Controller, Protocol):
+    """A controller whose schedule is known ahead, as latency-aware execution (vla_delay_steps > 0) needs."""
+
+    def planned_source(self, decision: int) -> str | None:
+        """'V' / 'L' of a decision before it is decided (idempotent)."""
+        ...
 
 
 class PolicyController:
@@ -125,7 +130,7 @@ ROBOSUITE_DIMS = (7, 8, (6,), (-1.0,), (1.0,))  # action dim, state dim, gripper
 
 
 def episode_dims(env) -> tuple[int, int, tuple[int, ...], np.ndarray]:
-    """(action dim, state dim, gripper dims, the hold's initial gripper command) of an env."""
+    """(action dim, state dim, gripper dims, the hold's gripper command: the middle of its bounds) of an env."""
     layout = getattr(env, "action", None)
     if layout is None:
         da, ds, grip, low, high = ROBOSUITE_DIMS
@@ -134,8 +139,6 @@ def episode_dims(env) -> tuple[int, int, tuple[int, ...], np.ndarray]:
         low, high = ([layout.low[g] for g in grip], [layout.high[g] for g in grip])
     mid = (np.asarray(low, np.float64) + np.asarray(high, np.float64)) / 2
     return da, ds, grip, mid.astype(np.float32)
-
-
 
 
 def _planned(controller, decision: int) -> str:
@@ -149,6 +152,30 @@ def _planned(controller, decision: int) -> str:
         raise ValueError(f"run_episode: vla_delay_steps > 0 needs the schedule known ahead; decision {decision} "
                          f"has planned source {source!r} (a risk-aware scheduler decides at the boundary)")
     return source
+
+
+def _history(actions: list, n_hist: int, da: int) -> np.ndarray:
+    """The last n_hist executed actions, zero-padded before the first (what the controller sees)."""
+    history = np.zeros((n_hist, da), dtype=np.float32)
+    if actions:
+        past = np.asarray(actions[-n_hist:], dtype=np.float32)
+        history[n_hist - len(past):] = past
+    return history
+
+
+def _check_decision(decision: int, chunk: np.ndarray, source: str, issued_early: bool, delay: int,
+                    exec_horizon: int | None, da: int) -> None:
+    """One line naming the decision when a controller returns something the execution cannot run: a
+    chunk needs the `delay` elapsed rows plus the executed ones (at least one row without exec_horizon)."""
+    if source not in ("V", "L"):
+        raise ValueError(f"run_episode: decision {decision} has source {source!r}, expected 'V' or 'L'")
+    if issued_early and source != "V":
+        raise ValueError(f"run_episode: decision {decision} was planned 'V' (issued early) but returned {source!r}")
+    rows = delay + (exec_horizon or 1)
+    if chunk.ndim != 2 or chunk.shape[1] != da or chunk.shape[0] < rows or not np.all(np.isfinite(chunk)):
+        raise ValueError(f"run_episode: decision {decision} returned a chunk of shape {chunk.shape}, "
+                         f"expected [>= {rows}, {da}] finite values"
+                         + (f" ({delay} elapsed + {exec_horizon} executed)" if delay else ""))
 
 
 def run_episode(env, controller: Controller, *, max_steps: int, exec_horizon: int | None,
@@ -201,26 +228,13 @@ def run_episode(env, controller: Controller, *, max_steps: int, exec_horizon: in
                 if recorder is not None:
                     recorder({"kind": "frame", **fr})
         if deciding:
-            history = np.zeros((n_hist, da), dtype=np.float32)
-            if actions:
-                past = np.asarray(actions[-n_hist:], dtype=np.float32)
-                history[n_hist - len(past):] = past
             t0 = time.perf_counter()
-            chunk, source = controller.decide(decision, obs, history)
+            chunk, source = controller.decide(decision, obs, _history(actions, n_hist, da))
             clock["decide_s"] += time.perf_counter() - t0
             chunk = np.asarray(chunk, dtype=np.float32)
-            if source not in ("V", "L"):
-                raise ValueError(f"run_episode: decision {decision} has source {source!r}, expected 'V' or 'L'")
-            if issue and source != "V":
-                raise ValueError(f"run_episode: decision {decision} was planned 'V' (issued early) but returned "
-                                 f"{source!r}")
             delay = k if source == "V" else 0
-            n_exec = exec_horizon if exec_horizon is not None else (chunk.shape[0] if chunk.ndim == 2 else 0)
-            if (chunk.ndim != 2 or chunk.shape[1] != da or chunk.shape[0] < max(delay + n_exec, 1)
-                    or not np.all(np.isfinite(chunk))):
-                raise ValueError(f"run_episode: decision {decision} returned a chunk of shape {chunk.shape}, "
-                                 f"expected [>= {delay + (exec_horizon or 1)}, {da}] finite values"
-                                 + (f" ({delay} elapsed + {n_exec} executed)" if delay else ""))
+            _check_decision(decision, chunk, source, issue, delay, exec_horizon, da)
+            n_exec = exec_horizon if exec_horizon is not None else chunk.shape[0]
             if k and source == "L" and (len(actions) < n_hist or "H" in sources[-n_hist:]):
                 raise ValueError(f"run_episode: local decision {decision} at step {t} would see a history padded "
                                  f"with {'holds' if len(actions) >= n_hist else 'zeros'} (history_length "
