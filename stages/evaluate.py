@@ -7,6 +7,7 @@ import json
 
 from ulap.analysis.summary import (
     CREDIT_FAMILIES,
+    REFERENCE_FAMILIES,
     all_comparisons,
     check_evaluation,
     compare_reruns,
@@ -133,7 +134,7 @@ def run(ctx):
                              expected_conditions=list(tasks_of))
     ctx.require("evaluation consistency", not fails, "; ".join(fails[:3]))
     # VLA-only is rho-independent: rerunning a sample in this process must reproduce it exactly
-    ref = "vla_only" if any(r["family"] == "vla_only" for r in rows) else "latency_vla_only"  # latency-only manifests
+    ref = next(f for f in REFERENCE_FAMILIES if any(r["family"] == f for r in rows))   # latency-only: latency_vla_only
     sample = [it for it in items if it["condition"]["family"] == ref][:2]
     again = [evaluate_episode(dict(it, save_episode=False))["row"] for it in sample]
     drift = compare_reruns([r for r in rows if r["family"] == ref][:len(again)], again)

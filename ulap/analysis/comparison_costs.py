@@ -13,11 +13,12 @@ from __future__ import annotations
 from typing import Iterable, Mapping
 
 from ulap.analysis.costs import CostProfile, CostTableError, cost_rows
+from ulap.analysis.summary import PRIOR_METHODS
 
 LOCAL_PATH = {"single": "ulap", "ensemble": "ulap", "risk": "ulap", "risk_ensemble": "ulap", "act": "act",
               "sp_vla": "sp_vla", "rt_cache": "rt_cache"}
 LOCAL_UNIT = {"ulap": "call", "act": "call", "sp_vla": "action", "rt_cache": "call"}   # one local invocation
-OWN_LOCAL_PATH = ("act", "sp_vla", "rt_cache")  # families whose local path is not ULAP
+OWN_LOCAL_PATH = PRIOR_METHODS  # families whose local path is not ULAP
 
 
 def check_comparison_profiles(profiles: Mapping[str, CostProfile], where: str = "costs.comparison_profiles") -> None:

@@ -28,7 +28,8 @@ LONGER_CHUNK_COLUMNS = LONGER_CHUNK.names
 FAMILIES = ["vla_only", "single", "ensemble", "risk", "risk_ensemble", "act", "sp_vla", "rt_cache", "longer_chunk",
             "latency_vla_only", "latency_ulap"]
 CREDIT_FAMILIES = ("risk", "risk_ensemble")  # App. D credit scheduler: ULAP runs at every post-initial boundary
-BASELINE_FAMILIES = ("vla_only", "latency_vla_only")
+REFERENCE_FAMILIES = ("vla_only", "latency_vla_only")   # the base policy alone: what the others are measured against
+PRIOR_METHODS = ("act", "sp_vla", "rt_cache")   # the paper's comparison methods (§4.2), each with its own local path
 # scheduler that must reproduce each family's decision string; None = not replayable (own trigger rule)
 FAMILY_SCHEDULER = {"vla_only": "vla_only", "longer_chunk": "vla_only", "latency_vla_only": "vla_only",
                     "single": "fixed", "ensemble": "fixed", "latency_ulap": "fixed", "risk": "credit", "risk_ensemble": "credit",
@@ -109,7 +110,7 @@ def _sort_key(cond: str, eps: dict) -> tuple:
 
 def _reference(cond: str, groups: dict) -> str:
     ep = next(iter(groups[cond].values()))
-    if ep["family"] in BASELINE_FAMILIES:
+    if ep["family"] in REFERENCE_FAMILIES:
         return cond
     want = "latency_vla_only" if ep["family"] == "latency_ulap" else "vla_only"
     found = [c for c, eps in groups.items() if next(iter(eps.values()))["family"] == want

@@ -9,12 +9,11 @@ from __future__ import annotations
 from typing import Iterable, Mapping
 
 from ulap.analysis.comparison_costs import LOCAL_PATH
-from ulap.analysis.summary import RETENTION_BAR
+from ulap.analysis.summary import PRIOR_METHODS, RETENTION_BAR
 
 COLUMNS = ["condition", "family", "task", "selection", "episodes", "successes", "success_rate", "retention",
            "call_reduction", "profile", "time_per_success_s", "speedup"]
 ULAP_FAMILIES = ("single", "ensemble", "risk", "risk_ensemble")
-BASELINE_FAMILIES = ("act", "sp_vla", "rt_cache")   # prior methods, every setting listed (paper §4.2)
 RETENTION = RETENTION_BAR
 
 
@@ -48,7 +47,7 @@ def baseline_table(summary_rows: Iterable[Mapping], comparison_cost_rows: Iterab
     summary = [r for r in summary_rows if r["task"] == "ALL"]
     costs = list(comparison_cost_rows)
     picked = [(r, "reference") for r in summary if r["family"] == "vla_only"] + best_ulap(summary)
-    picked += [(r, "every setting") for r in summary if r["family"] in BASELINE_FAMILIES]
+    picked += [(r, "every setting") for r in summary if r["family"] in PRIOR_METHODS]   # paper §4.2
     ref_time = None
     for c in costs:
         if c["family"] == "vla_only" and _num(c["time_per_success_s"]) is not None:

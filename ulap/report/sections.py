@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import Protocol
 
+from ulap.analysis.summary import PRIOR_METHODS
 from ulap.io.tables import (
     AUDIT,
     CLAIMS,
@@ -22,7 +23,7 @@ from ulap.io.tables import (
     REPLAY,
     SUMMARY,
 )
-from ulap.report.baselines_table import BASELINE_FAMILIES, baseline_table
+from ulap.report.baselines_table import baseline_table
 
 UPSTREAM = ("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures", "claims")
 
@@ -203,7 +204,7 @@ BASELINES = [("condition", "text"), ("task", "text"), ("selection", "text"), ("e
 
 def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
     """Paper §4.2 / Fig. jepa-spvla: ACT, SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
-    if not any(r["family"] in BASELINE_FAMILIES for r in summary):
+    if not any(r["family"] in PRIOR_METHODS for r in summary):
         return []
     priced = (COMPARISON_COSTS.read(inp.file("costs", "comparison_costs.csv"))
               if inp.has("costs", "comparison_costs.csv") else [])

@@ -26,7 +26,7 @@ from .common import (
 )
 
 FRONTIER_FAMILIES = ("vla_only", "single", "ensemble", "risk", "risk_ensemble")
-BASELINE_FAMILIES = ("vla_only", "single", "ensemble", "risk", "risk_ensemble", "act", "sp_vla", "rt_cache")
+BASELINE_PLOT_FAMILIES = ("vla_only", "single", "ensemble", "risk", "risk_ensemble", "act", "sp_vla", "rt_cache")
 CONNECTED = ("single", "ensemble", "risk", "risk_ensemble", "act", "longer_chunk")  # families drawn as a line over rho/H
 RETENTION_BANDS = ((0.95, GREEN, "≥95% retention"), (0.90, AMBER, "90–95%"))  # paper's bands
 
@@ -221,7 +221,7 @@ def build_frontier(rows, out_dir, *, name: str = "frontier", families=FRONTIER_F
 
 def build_baselines(rows, out_dir, *, name: str = "baselines", table: str = "summary") -> list[Path]:
     """ACT, SP-VLA and RT-Cache next to VLA-ULAP on the same plane (paper §4.2, Fig. jepa-spvla)."""
-    return build_frontier(rows, out_dir, name=name, families=BASELINE_FAMILIES, per_task=False,
+    return build_frontier(rows, out_dir, name=name, families=BASELINE_PLOT_FAMILIES, per_task=False,
                           title="VLA-ULAP vs prior methods", table=table)
 
 
