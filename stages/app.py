@@ -1,10 +1,13 @@
 """The vla-ulap DAG: which stages exist, what they depend on, which manifest keys they read.
 
 collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus act (the ACT
-baseline, encode -> act -> evaluate / costs), replay, plan and claims (see README), and `variants`, which gathers `evaluate` of the base manifest and of every
-`[variants.NAME]` (paper App. "Ablation studies"; the engine runs each variant as instances
-`stage:NAME`, sharing every artifact whose key the variant leaves unchanged). Stage modules are thin: read inputs, call `ulap`, write outputs and checks.
-Each stage declares the dotted manifest keys it reads; only those enter its key (a change to
+baseline, encode -> act -> evaluate / costs), replay, plan and claims. `encode` runs after `audit`
+without keying on it (`after=`), so chains that differ only in their eval states share features.
+
+Two instance groups run the same stages as `stage:NAME`, sharing every artifact whose key they leave
+unchanged: `[benchmarks.NAME]` chains, which `report` gathers into one report, and `[variants.NAME]`
+(paper App. "Ablation studies"), which `variants` gathers against the base. Stage modules are thin:
+read inputs, call `ulap`, write outputs and checks. Each stage declares the dotted manifest keys it reads; only those enter its key (a change to
 `collect.min_success_rate` reruns collect, not evaluate). Stage modules are named, not imported,
 so `ulap status` never loads torch or the simulator.
 """
