@@ -116,7 +116,7 @@ STAGES = [
           description="figures (Vega-Lite -> SVG/PNG)"),
     Stage("claims", "stages.claims:run", params=("claims",), description="audit the paper's reported numbers"),
     Stage("report", "stages.report:run", deps=("claims",),
-          deps_all_variants=("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures"),
+          deps_all_variants=("collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures"),
           gather_groups=("benchmarks",), params=("report",), reads_manifest_name=True,
           export=export_report, description="HTML + Markdown report: main table across [benchmarks.*], one "
                                             "part per benchmark chain, claims audit"),

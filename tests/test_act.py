@@ -142,6 +142,30 @@ def test_without_validation_episodes_the_last_epoch_is_kept_and_checked_alike():
     assert trained.selected_epoch == selected_row(trained.curves, "val_l1")["epoch"] == 3
 
 
+def test_the_report_puts_the_trained_act_beside_the_paper_size(tmp_path):
+    from ulap.report.sections import act_size_table
+
+    ex = toy_examples()
+    part = split_episodes(ex.episode_task_map(), 0, (0.6, 0.4, 0.0))
+    c = ACTConfig(**{**config_for("reduced", ex, 3).to_dict(), **TINY})
+    save_act(tmp_path / "act", train_act(ex, part, c, ACTTrainConfig(epochs=1, batch_size=8, threads=1), ["a", "b", "c"]))
+
+    class Inp:
+        def file(self, stage, rel):
+            return tmp_path / stage / rel
+
+    (t,) = act_size_table(Inp(), {"act": "0" * 16})
+    counts = [r[1] for r in t["rows"]]
+    assert counts[0] == parameter_count(ACT(c)) and counts[3] == 51_600_000
+    assert counts[1:3] == [paper_size_parameters(c.action_dim, c.proprio_dim, c.num_views, 3)[k] for k in ("ours", "lerobot")]
+    meta = json.loads((tmp_path / "act" / "act.json").read_text())
+    (tmp_path / "act" / "act.json").write_text(json.dumps(dict(meta, parameters=meta["parameters"] + 1)))
+    with pytest.raises(ValueError, match="act.json: parameters: recorded"):
+        act_size_table(Inp(), {"act": "0" * 16})
+    (tmp_path / "act" / "act.json").write_text(json.dumps({"format": meta["format"], "enabled": False}))
+    assert act_size_table(Inp(), {"act": "0" * 16}) == []
+
+
 def test_selected_row_is_the_earliest_lowest_finite_metric():
     rows = [{"epoch": 1, "m": 0.5}, {"epoch": 2, "m": float("nan")}, {"epoch": 3, "m": 0.2}, {"epoch": 4, "m": 0.2}]
     assert selected_row(rows, "m")["epoch"] == 3

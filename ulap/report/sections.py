@@ -10,7 +10,10 @@ import json
 from pathlib import Path
 from typing import Protocol
 
+import torch
+
 from ulap.analysis.summary import PRIOR_METHODS
+from ulap.baselines.act.model import ACT, PAPER_PARAMETERS, ACTConfig, paper_size_parameters, parameter_count
 from ulap.io.tables import (
     AUDIT,
     CLAIMS,
@@ -25,7 +28,7 @@ from ulap.io.tables import (
 )
 from ulap.report.baselines_table import baseline_table
 
-UPSTREAM = ("collect", "audit", "train", "evaluate", "replay", "plan", "costs", "figures", "claims")
+UPSTREAM = ("collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures", "claims")
 
 
 class ReportInputs(Protocol):
@@ -218,11 +221,36 @@ def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
                      "call), top-5 cosine neighbours among training-split teacher frames, mean of their following "
                      "chunks. Time per successful episode from the comparison cost profiles (" + names + "); "
                      "speedup = VLA-only time / method time. RT-Cache has no printed device cost in the paper.",
-             "tables": [table("baselines", "Baselines in the hybrid framework", rows, BASELINES, [key["evaluate"], key["costs"]])],
+             "tables": [table("baselines", "Baselines in the hybrid framework", rows, BASELINES, [key["evaluate"], key["costs"]])]
+             + act_size_table(inp, key),
              "figures": fig(inp, "baselines", "ACT, SP-VLA and RT-Cache vs VLA-ULAP: success rate vs VLA-call "
                             "reduction (task ALL)", [key["figures"], key["evaluate"]])
              + fig(inp, "baselines_costs", "Inference time and energy per successful episode, each local path "
                    "priced with its comparison profile", [key["figures"], key["costs"]])}]
+
+
+def act_size_table(inp, key: dict) -> list[dict]:
+    """The ACT trained here beside the paper-size configuration (§4.2: "ACT's 51.6M-parameter model"),
+    counted from the checkpoint's config; nothing when the act stage is disabled."""
+    meta = json.loads(inp.file("act", "act.json").read_text())
+    if not meta.get("enabled"):
+        return []
+    c = ACTConfig(**meta["config"])
+    with torch.device("meta"):
+        built = parameter_count(ACT(c))
+    if built != meta["parameters"]:
+        raise ValueError(f"act.json: parameters: recorded {meta['parameters']}, the recorded config builds {built}")
+    paper = paper_size_parameters(c.action_dim, c.proprio_dim, c.num_views, c.num_tasks)
+    tc = meta.get("train_config", {})
+    rows = [{"model": f"trained here (width {c.dim_model}, {tc.get('epochs', '?')} epochs, selected epoch "
+                      f"{meta['selected_epoch']})", "parameters": built},
+            {"model": "paper size on the frozen 7x7x192 features (width 512, LeRobot's layer counts)",
+             "parameters": paper["ours"]},
+            {"model": "paper size with LeRobot's ResNet18 trunk instead (not runnable here: no ImageNet weights)",
+             "parameters": paper["lerobot"]},
+            {"model": "paper §4.2, as printed", "parameters": int(PAPER_PARAMETERS)}]
+    return [table("act_size", "ACT: parameters here and at the paper's size", rows,
+                  [("model", "text"), ("parameters", "int")], [key["act"]])]
 
 
 # paper §4.5, Table ulap-safety: (task, pi0.5-only successes, VLA-ULAP successes, episodes, VLA-call reduction)
