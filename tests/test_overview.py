@@ -104,3 +104,8 @@ def test_findings_mark_reproduced_not_reproduced_and_not_testable():
     flat = chain(longer=[{"exec_horizon": 32, "success_rate": 0.95, "call_reduction": 0.5}])
     assert {f["finding"]: f["status"] for f in findings([flat])}["local prediction beats longer open-loop chunks"] \
         == NOT_REPRODUCED
+    # the dominance finding covers every prior method run, ACT included (paper §4.2: all three alternatives)
+    act = dict(SPEC, **{"act_rho0.8": ("act", "0.8", [(1, 2)] * 20), "sp_vla_x8": ("sp_vla", None, [(1, 9)] * 18 + [(0, 9)] * 2)})
+    (dom,) = [f for f in findings([chain(spec=act)]) if f["finding"].startswith("VLA-ULAP dominates")]
+    assert dom["finding"] == "VLA-ULAP dominates every prior method run (act, sp_vla)"
+    assert dom["status"] == NOT_REPRODUCED and dom["ours"] == "not dominated: act_rho0.8"   # 100 % at 80 %

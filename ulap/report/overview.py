@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from fractions import Fraction
 
-from ulap.analysis.summary import RETENTION_BAR
+from ulap.analysis.summary import PRIOR_METHODS, RETENTION_BAR
 from ulap.report.render import format_value, parse_markdown_tables
 from ulap.report.sections import table
 from ulap.report.verify import recompute
@@ -177,7 +177,8 @@ PAPER_MIN_REDUCTION = 0.453       # §4.1: 45.3-77.3 % fewer VLA calls at >= 95 
 PAPER_RETENTION = "95.0-98.5 % retention at 45.3-77.3 % fewer calls (four benchmarks)"
 PAPER_ENSEMBLE = "mean +0.99 pp (GR00T), +0.68 pp (VLA-JEPA)"        # §4.1, over nine fractions
 PAPER_LONGER = "VLA-ULAP above every H' at matched call reduction (App. F)"
-PAPER_DOMINANCE = "higher success at every speedup (LIBERO x VLA-JEPA)"   # Fig. jepa-spvla
+PAPER_DOMINANCE = ("a better observed frontier than ACT, SP-VLA and RT-Cache "
+                   "(LIBERO x VLA-JEPA)")                                  # §4.2, Fig. jepa-spvla
 PAPER_LATENCY_GAIN = "+11.0 / +15.5 pp (LIBERO-Safety, two tasks)"       # §4.5, Table ulap-safety
 PAPER_REAL_ROBOT = "R = 70.3 % / 71.9 % (ping-pong / glue-stick), more successes than GR00T-only"   # §4.6
 ALPHA = 0.05
@@ -224,14 +225,16 @@ def _longer_finding(ch: Chain, st: dict) -> dict | None:
 
 
 def _dominance_finding(ch: Chain, st: dict) -> dict | None:
-    base = [(c, s) for c, s in st.items() if s["family"] in ("sp_vla", "rt_cache") and s["call_reduction"] is not None]
+    base = [(c, s) for c, s in st.items() if s["family"] in PRIOR_METHODS and s["call_reduction"] is not None]
     if not base:
         return None
     ulap = [s for s in st.values() if s["family"] in ("single", "ensemble") and s["call_reduction"] is not None]
-    beaten = [c for c, b in base if not any(u["call_reduction"] >= b["call_reduction"]
-                                            and u["success_rate"] >= b["success_rate"] for u in ulap)]
-    return _finding("VLA-ULAP dominates SP-VLA and RT-Cache", ch.label, PAPER_DOMINANCE,
-                    f"dominated: all {len(base)}" if not beaten else "not dominated: " + ", ".join(beaten), not beaten)
+    undominated = [c for c, b in base if not any(u["call_reduction"] >= b["call_reduction"]
+                                                 and u["success_rate"] >= b["success_rate"] for u in ulap)]
+    methods = ", ".join(sorted({s["family"] for _, s in base}))
+    return _finding(f"VLA-ULAP dominates every prior method run ({methods})", ch.label, PAPER_DOMINANCE,
+                    f"dominated: all {len(base)}" if not undominated else "not dominated: " + ", ".join(undominated),
+                    not undominated)
 
 
 def _latency_finding(ch: Chain, lat: list[dict]) -> dict | None:
