@@ -148,6 +148,21 @@ class OnnxEncoder:
         return np.concatenate(out).astype(np.float32, copy=False)
 
 
+def _backend_device(device: str, backend: str) -> str:
+    """The device a backend runs on: `auto` falls back to the CPU where the backend has no GPU path
+    (int8 ONNX, or onnxruntime without CUDA); an explicit GPU request then fails in one line."""
+    try:
+        resolved = resolve_device(device)
+    except DeviceError as exc:
+        raise FastPathError(str(exc)) from None
+    if resolved == "cpu" or backend == "torch" or (backend == "onnx" and onnx_has_cuda()):
+        return resolved
+    if str(device).strip().lower() != "auto":
+        why = "is CPU only" if backend == "onnx-int8" else "needs onnxruntime's CUDAExecutionProvider"
+        raise FastPathError(f"backend {backend!r} on device {device!r}: {backend} {why}")
+    return "cpu"
+
+
 class LocalPredictor:
     """`predict(images, state, history, task_index)` -> (chunk float32 [H, Da], embeddings float32
     [K, fusion_dim]).
@@ -165,17 +180,7 @@ class LocalPredictor:
             raise FastPathError(f"backend {backend!r}: expected one of {BACKENDS}")
         if members not in MEMBER_PATHS:
             raise FastPathError(f"members {members!r}: expected one of {MEMBER_PATHS}")
-        try:
-            resolved = resolve_device(device)
-        except DeviceError as exc:
-            raise FastPathError(str(exc)) from None
-        if resolved != "cpu" and backend != "torch":
-            explicit = str(device).strip().lower() != "auto"
-            if backend == "onnx-int8" or not onnx_has_cuda():
-                if explicit:
-                    why = "is CPU only" if backend == "onnx-int8" else "needs onnxruntime's CUDAExecutionProvider"
-                    raise FastPathError(f"backend {backend!r} on device {device!r}: {backend} {why}")
-                resolved = "cpu"
+        resolved = _backend_device(device, backend)
         self.ensemble = predictor if isinstance(predictor, Ensemble) else Ensemble(predictor, **ensemble_kwargs)
         c = self.ensemble.config
         if encoder.feature_dim != c.feature_dim or encoder.grid != c.grid:
