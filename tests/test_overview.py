@@ -75,6 +75,19 @@ def test_main_rows_and_verification_fail_on_a_changed_number(tmp_path):
     assert any("ensemble_condition" in p for p in verify_overview(sel, [ch]))
 
 
+def test_a_latency_only_chain_has_no_main_row_and_verifies(tmp_path):
+    """manifests/latency.toml has no VLA-only grid: its report has an empty main table, which is right, while a
+    grid chain whose row is missing is caught."""
+    lat = chain(spec={"latency_vla_only_k3": ("latency_vla_only", None, [(1, 10)] * 5),
+                      "latency_ulap_rho0.5_k3": ("latency_ulap", "0.5", [(1, 5)] * 5)})
+    assert main_rows([lat]) == []
+    render_report("t", opening_sections([lat], {}, None, ["k"]), tmp_path)
+    assert verify_overview((tmp_path / "report.md").read_text(), [lat]) == []
+    grid = chain(name="b")
+    assert any("has a VLA-only grid but no row" in p for p in verify_overview((tmp_path / "report.md").read_text(),
+                                                                              [lat, grid]))
+
+
 def test_real_robot_rows_follow_the_papers_formula():
     bench = {"name": "so101", "suite": "pick_place", "eval_placement": "ood", "policy": "teacher",
              "suite_of": {"t": "pick_place"}}

@@ -294,6 +294,10 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
             problems.append(f"table {table_id}: {ident} {col} printed {printed}, recomputed {format_value(value, fmt)}")
 
     by_label = {c.label: c for c in chains}
+    # every chain with a VLA-only grid has a main row; a latency-only chain has none (main_rows)
+    expected = {c.label for c in chains if any(e["family"] == "vla_only" for e in c.episodes)}
+    problems += [f"table main: chain {label!r} has a VLA-only grid but no row"
+                 for label in sorted(expected - {cell["benchmark"] for cell in _cells(tables["main"])})]
     for cell in _cells(tables["main"]):
         ch = by_label.get(cell["benchmark"])
         if ch is None:
@@ -325,7 +329,7 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
                 continue
             for col, src in zip(cols, ("success_rate", "call_reduction")):
                 check("longer_scenes", f"{cell['benchmark']}/{cond}", col, cell[col], want[src], "percent:1")
-    if not checked:
+    if expected and not checked:
         problems.append("no derived numbers found to verify in the main table")
     return problems
 
