@@ -111,8 +111,9 @@ def test_the_cliff_is_the_first_fraction_below_95_percent_retention(tmp_path):
     e = rows["epochs_30"]
     assert (e["held_to"], e["held_call_reduction"], e["cliff_rho"], e["cliff_success_rate"]) == ("0.5", 0.5, "0.7", 0.9)
     assert e["overrides"] == "train.epochs = 30" and e["fractions"] == 4 and e["vla_only_success_rate"] == 0.95
-    held = cliffs({"": episodes({"vla_only": [1] * 20, "single_rho0.5": [1] * 19 + [0]}, {"vla_only": 8, "single_rho0.5": 4})}, {})
-    assert (held[0]["held_to"], held[0]["cliff_rho"], held[0]["cliff_success_rate"]) == ("0.5", "none", None)
+    steady = episodes({"vla_only": [1] * 20, "single_rho0.5": [1] * 19 + [0]}, {"vla_only": 8, "single_rho0.5": 4})
+    held = cliffs({"": BASE, "v": steady}, {})[-1]
+    assert (held["held_to"], held["cliff_rho"], held["cliff_success_rate"]) == ("0.5", "none", None)
     truth = recompute_cliffs({"": BASE, "epochs_30": steps})
     assert {k: v for k, v in rows["epochs_30"].items() if k in truth[("epochs_30", "single")]} == truth[("epochs_30", "single")]
     # printed and re-read: a tampered cliff is caught
@@ -122,6 +123,11 @@ def test_the_cliff_is_the_first_fraction_below_95_percent_retention(tmp_path):
     bad = report(tmp_path, compare(BASE, WORSE, "v"), [], [dict(cl[0], cliff_rho="1.0")] + cl[1:])
     assert any("variants_cliff: (base)/single cliff_rho printed 1.0, recomputed 0.5" in p
                for p in verify(bad, {"": BASE, "v": WORSE}))
+
+
+def test_without_variants_there_is_no_cliff_table_even_without_a_grid():
+    latency_only = [dict(r, condition="latency_vla_only_k3", family="latency_vla_only") for r in BASE[:4]]
+    assert cliffs({"": latency_only}, {}) == [] and cliffs({"": BASE}, {}) == []
 
 
 def test_variants_fall_into_the_papers_ablation_topics():

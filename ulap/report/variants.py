@@ -164,7 +164,10 @@ def compare(base_rows, variant_rows, variant: str) -> list[dict]:
 def cliffs(episodes: Mapping[str, list[dict]], overrides: Mapping[str, Mapping]) -> list[dict]:
     """CLIFF rows, the base ("") first: per instance and family, how far the local fraction can rise before
     success falls below 95 % of that instance's own VLA-only success. held_to = the largest evaluated rho
-    at which it and every smaller one retain >= 95 %; cliff = the first that does not ("none")."""
+    at which it and every smaller one retain >= 95 %; cliff = the first that does not ("none"). Nothing
+    without a variant to compare (a latency-only manifest has no VLA-only grid at all)."""
+    if len(episodes) < 2:
+        return []
     out = []
     for variant, rows in episodes.items():
         conds = _conditions(rows, f"variant {variant}" if variant else "base")
