@@ -6,10 +6,9 @@ variants.md next to the main report."""
 from __future__ import annotations
 
 from ulap.io.tables import EPISODES
-from ulap.report.figures.variants import build_variants
 from ulap.report.render import parse_markdown_tables, render_report
-from ulap.report.variants import (CLIFF, FINDINGS, VARIANTS, cliffs, compare, finding, sections, topic, verify,
-                                  vla_only_identical)
+from ulap.report.variants import (CLIFF, FINDINGS, VARIANTS, cliffs, compare, finding, sections, topic_figures,
+                                  verify, vla_only_identical)
 
 
 def run(ctx):
@@ -34,24 +33,10 @@ def run(ctx):
     VARIANTS.write(ctx.out / "variants.csv", frontier)
     FINDINGS.write(ctx.out / "variants_findings.csv", findings)
     CLIFF.write(ctx.out / "variants_cliff.csv", cliff)
-    refs = [r for r in episodes[""] if r["family"] == "vla_only"]
-    baseline = sum(r["success"] for r in refs) / len(refs)
-    figures, by_topic = [], {}
-    for variant in [v for v in instances if v]:
-        by_topic.setdefault(topic(ctx.variant_overrides.get(variant, {})), []).append(variant)
-    for (name, title), members in by_topic.items():
-        rows = [r for r in frontier if r["variant"] in members]
-        if not rows:
-            continue
-        build_variants(rows, baseline, ctx.out / "figures", name=f"variants_{name}", title=title)
-        figures.append({"caption": f"{title}: {', '.join(members)} (one colour each) against the base (orange) "
-                                   "over the local fractions; star and dashed line: the base's VLA-only success; "
-                                   "green/amber: >= 95 % / 90-95 % retention.",
-                        "png": str(ctx.out / "figures" / f"variants_{name}.png"),
-                        "svg": str(ctx.out / "figures" / f"variants_{name}.svg"),
-                        "source_keys": [instances[v].key[:16] for v in ["", *members]]})
-    ctx.count("figures", len(figures))
     keys = {v: a.key[:16] for v, a in instances.items()}
+    overrides = {v: ctx.variant_overrides.get(v, {}) for v in instances if v}
+    figures = topic_figures(frontier, episodes[""], overrides, keys, ctx.out / "figures")
+    ctx.count("figures", len(figures))
     render_report(ctx.params["report"]["title"] + ": variants",
                   sections(ctx.manifest.name, frontier, findings, keys, identical, figures, cliff), ctx.out)
     md = (ctx.out / "report.md").read_text()

@@ -155,3 +155,17 @@ def test_a_topic_figure_has_one_panel_per_family_with_a_colour_per_variant(tmp_p
               for e in [layer.get("encoding", {})] if "color" in e]
     assert scales and all(s["domain"] == ["VLA only", "base (single)", "a (single)", "b (single)"] for s in scales)
     assert len(set(scales[0]["range"][2:])) == 2
+
+
+@pytest.mark.slow
+def test_one_figure_per_topic_and_none_for_a_topic_without_rows(tmp_path):
+    from ulap.report.variants import topic_figures
+
+    frontier = compare(BASE, WORSE, "no_state_mlp") + compare(BASE, BASE, "no_history") + compare(BASE, BASE, "epochs_30")
+    overrides = {"no_state_mlp": {"train.model.state_mlp": False}, "no_history": {"train.model.history": False},
+                 "epochs_30": {"train.epochs": 30}, "grid_14": {"encode.grid": 14}}     # grid_14: no rows
+    keys = {"": "0" * 16, "no_state_mlp": "1" * 16, "no_history": "2" * 16, "epochs_30": "3" * 16, "grid_14": "4" * 16}
+    figs = topic_figures(frontier, BASE, overrides, keys, tmp_path)
+    assert [f["png"].rsplit("/", 1)[-1] for f in figs] == ["variants_inputs.png", "variants_budget.png"]
+    assert figs[0]["caption"].startswith("Input ablations: no_state_mlp, no_history")
+    assert figs[0]["source_keys"] == ["0" * 16, "1" * 16, "2" * 16] and (tmp_path / "variants_budget.svg").is_file()

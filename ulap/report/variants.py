@@ -12,6 +12,7 @@ tests, Holm correction across the nine fractions; all adjusted p > 0.71").
 from __future__ import annotations
 
 from collections import defaultdict
+from pathlib import Path
 from fractions import Fraction
 from typing import Iterable, Mapping
 
@@ -19,6 +20,7 @@ from ulap.analysis.stats import discordant_counts, holm, mcnemar_exact
 from ulap.analysis.summary import RETENTION_BAR, parse_episode
 from ulap.control.schedulers import format_fraction
 from ulap.io.tables import Table
+from ulap.report.figures.variants import build_variants
 from ulap.report.render import format_value, parse_markdown_tables
 
 FAMILIES = ("single", "ensemble")
@@ -262,6 +264,30 @@ def finding(variant: str, overrides: Mapping, rows: list[dict], base_params: Map
                 "inconclusive" if mod == agg == 0 else "disagrees")
         verdict = f"{head} in direction ({parts})" + ("" if sig else ", not significant")
     return {**out, "paper": paper["text"], "ours": ours, "verdict": verdict}
+
+
+def topic_figures(frontier: list[dict], base_rows: list[dict], overrides: Mapping[str, Mapping],
+                  keys: Mapping[str, str], out_dir) -> list[dict]:
+    """One comparison figure per ablation topic (paper App. "Ablation studies": inputs, token grid,
+    backbone; here also the training budget), as render_report figure entries; none without rows."""
+    by_topic: dict[tuple[str, str], list[str]] = {}
+    for variant, over in overrides.items():
+        by_topic.setdefault(topic(over), []).append(variant)
+    out = []
+    for (name, title), members in by_topic.items():
+        rows = [r for r in frontier if r["variant"] in members]
+        if not rows:
+            continue
+        refs = [r for r in base_rows if r["family"] == "vla_only"]    # compare() found exactly one
+        build_variants(rows, sum(int(r["success"]) for r in refs) / len(refs), out_dir, name=f"variants_{name}",
+                       title=title)
+        out.append({"caption": f"{title}: {', '.join(members)} (one colour each) against the base (orange) over "
+                               "the local fractions; star and dashed line: the base's VLA-only success; green/amber: "
+                               ">= 95 % / 90-95 % retention.",
+                    "png": str(Path(out_dir) / f"variants_{name}.png"),
+                    "svg": str(Path(out_dir) / f"variants_{name}.svg"),
+                    "source_keys": [keys[v] for v in ["", *members]]})
+    return out
 
 
 # ---- the report --------------------------------------------------------------------------------
