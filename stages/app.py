@@ -1,7 +1,9 @@
 """The vla-ulap DAG: which stages exist, what they depend on, which manifest keys they read.
 
-collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus act (the ACT
-baseline, encode -> act -> evaluate / costs), replay, plan and claims. `encode` runs after `audit`
+base -> collect -> audit -> encode -> train -> evaluate -> costs -> figures -> report, plus act (the ACT
+baseline, encode -> act -> evaluate / costs), replay, plan and claims. `base` trains the chain's learned
+base policy when collect.policy = "learned" (else it writes an empty artifact); collect, evaluate and
+costs then run it as the VLA, and the audit checks its demonstrations' initial states too. `encode` runs after `audit`
 without keying on it (`after=`), so chains that differ only in their eval states share features.
 
 Two instance groups run the same stages as `stage:NAME`, sharing every artifact whose key they leave
@@ -82,11 +84,16 @@ def export_variants(artifact: Path, reports: Path) -> None:
 
 
 STAGES = [
-    Stage("collect", "stages.collect:run",
+    Stage("base", "stages.base:run",
+          params=BENCH + ("benchmark.suite", "initial_states.train_seed", "initial_states.train_placement",
+                          "collect.policy", "collect.image_format", "base") + ENCODER + ("encode.backend",),
+          data_paths=encoder_weights,
+          description="the learned base policy (collect.policy = \"learned\"): teacher demonstrations, behaviour cloning"),
+    Stage("collect", "stages.collect:run", deps=("base",),
           params=BENCH + ("benchmark.suite", "initial_states.train_set", "initial_states.train_seed", "initial_states.train_placement",
                           "collect"),
           description="base-policy rollouts on the train initial states (MCAP per episode)"),
-    Stage("audit", "stages.audit:run", deps=("collect",),
+    Stage("audit", "stages.audit:run", deps=("collect", "base"),
           params=("benchmark.name", "initial_states.eval_set", "initial_states.eval_seed", "initial_states.eval_count",
                   "initial_states.eval_placement", "audit", "evaluate.tasks", "evaluate.latency"),
           description="eval initial states, proven disjoint from the train ones"),
@@ -98,7 +105,7 @@ STAGES = [
     Stage("act", "stages.act:run", deps=("encode",),
           params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride", "train.split_seed", "act"),
           description="ACT baseline (CVAE, LeRobot's architecture) on the frozen features, ULAP's split"),
-    Stage("evaluate", "stages.evaluate:run", deps=("train", "audit", "encode", "act"),
+    Stage("evaluate", "stages.evaluate:run", deps=("train", "audit", "encode", "act", "base"),
           params=BENCH + ("benchmark.suite", "initial_states.eval_count", "initial_states.eval_placement",
                           "collect.policy") + ENCODER + ("encode.backend", "evaluate"),
           data_paths=encoder_weights,
@@ -108,7 +115,7 @@ STAGES = [
           description="offline adaptive-scheduler comparison vs fixed, with the oracle bound"),
     Stage("plan", "stages.plan:run", deps=("evaluate",), params=("plan",),
           description="fleet planner: local fraction per task under a server budget (LP)"),
-    Stage("costs", "stages.costs:run", deps=("evaluate", "train", "audit", "act"),
+    Stage("costs", "stages.costs:run", deps=("evaluate", "train", "audit", "act", "base"),
           params=("benchmark.camera_size", "benchmark.chunk_length", "collect.policy", "evaluate.backend",
                   "evaluate.threads", "costs", "encode.backend") + ENCODER, data_paths=encoder_weights,
           description="time/energy per successful episode; this machine's latencies measured (volatile)"),
@@ -116,7 +123,7 @@ STAGES = [
           description="figures (Vega-Lite -> SVG/PNG)"),
     Stage("claims", "stages.claims:run", params=("claims",), description="audit the paper's reported numbers"),
     Stage("report", "stages.report:run", deps=("claims",),
-          deps_all_variants=("collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures"),
+          deps_all_variants=("base", "collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures"),
           gather_groups=("benchmarks",), params=("report",), reads_manifest_name=True,
           export=export_report, description="HTML + Markdown report: main table across [benchmarks.*], one "
                                             "part per benchmark chain, claims audit"),

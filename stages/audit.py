@@ -1,5 +1,6 @@
-"""`audit` stage: build the eval initial states and prove them disjoint from the recorded train ones
-(paper App. B, VLA-JEPA: no overlap, L-infinity tolerance 1e-4). Any overlap fails the stage."""
+"""`audit` stage: build the eval initial states and prove them disjoint from the recorded train ones, the
+collect rollouts' and a learned base's demonstrations' (paper App. B, VLA-JEPA: no overlap, L-infinity
+tolerance 1e-4). Any overlap fails the stage."""
 from __future__ import annotations
 
 import json
@@ -19,6 +20,9 @@ def eval_tasks(evaluate: dict) -> list[str]:
 def run(ctx):
     init, ev = ctx.params["initial_states"], ctx.params["evaluate"]
     train = json.loads(ctx.input("collect").file("initial_states.json").read_text())
+    base = ctx.input("base")
+    if "initial_states.json" in base.files:   # a learned base's demonstrations are training data too
+        train += json.loads(base.file("initial_states.json").read_text())
     records = []
     for task in eval_tasks(ev):
         count = init["eval_count"]

@@ -1,4 +1,5 @@
-"""`collect` stage: teacher (or remote VLA) rollouts on the train initial states, one MCAP each."""
+"""`collect` stage: base-policy rollouts (scripted teacher, learned base, remote VLA) on the train initial
+states, one MCAP each."""
 from __future__ import annotations
 
 import json
@@ -10,28 +11,41 @@ from ulap.jobs.collect import collect_episode
 from ulap.jobs.lerobot_import import import_dataset
 from ulap.sim.benchmark import get_benchmark
 
+from stages.inputs import base_policy
 
-def run(ctx):
-    bench, init, col = ctx.params["benchmark"], ctx.params["initial_states"], ctx.params["collect"]
-    if col["source"] != "simulator":   # collect.source = "lerobot:PATH": a recorded dataset, no rollouts
-        return run_import(ctx)
-    items = [{"task": t, "split": init["train_set"], "index": i, "base_seed": init["train_seed"],
-              "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
-              "exec_horizon": bench["exec_horizon"].get(t, bench["chunk_length"]),
-              "stride": bench["stride"], "policy": col["policy"], "image_format": col["image_format"],
-              "benchmark": bench["name"], "placement": init["train_placement"],
-              "disturbances": dict(bench["disturbances"]) if bench["disturbances"] else None}
-             for t in bench["tasks"] for i in range(col["attempts"])]
-    results = ctx.map(collect_episode, items, desc="episodes")
+
+def episode_items(p: dict, *, policy: str, split: str, attempts: int) -> list[dict]:
+    """One rollout item per (task, attempt) on the train-side initial states of `split`."""
+    bench, init, col = p["benchmark"], p["initial_states"], p["collect"]
+    return [{"task": t, "split": split, "index": i, "base_seed": init["train_seed"],
+             "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+             "exec_horizon": bench["exec_horizon"].get(t, bench["chunk_length"]),
+             "stride": bench["stride"], "policy": policy, "image_format": col["image_format"],
+             "benchmark": bench["name"], "placement": init["train_placement"],
+             "disturbances": dict(bench["disturbances"]) if bench["disturbances"] else None}
+            for t in bench["tasks"] for i in range(attempts)]
+
+
+def write_episodes(ctx, results, folder: str) -> tuple[list[dict], list[dict]]:
+    """Each result's MCAP as <folder>/<task>/<index>.mcap; (CSV rows with their file, initial-state records)."""
     rows, records = [], []
     for res in results:
         row = dict(res["row"])
-        row["file"] = f"episodes/{row['task']}/{row['index']:04d}.mcap"
+        row["file"] = f"{folder}/{row['task']}/{row['index']:04d}.mcap"
         path = ctx.out / row["file"]
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(res["mcap"])
         rows.append(row)
         records.append(dict(res["record"], state=[float(x) for x in res["record"]["state"]]))
+    return rows, records
+
+
+def run(ctx):
+    bench, init, col = ctx.params["benchmark"], ctx.params["initial_states"], ctx.params["collect"]
+    if col["source"] != "simulator":   # collect.source = "lerobot:PATH": a recorded dataset, no rollouts
+        return run_import(ctx)
+    items = episode_items(ctx.params, policy=base_policy(ctx), split=init["train_set"], attempts=col["attempts"])
+    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="episodes"), "episodes")
     COLLECT_EPISODES.write(ctx.out / "episodes.csv", rows)
     (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
 
@@ -40,11 +54,17 @@ def run(ctx):
     for task in bench["tasks"]:
         mine = [r for r in rows if r["task"] == task]
         ctx.count(f"success_rate/{task}", round(sum(r["success"] for r in mine) / len(mine), 6))
+    learned = col["policy"] == "learned"
     for suite, tasks in teacher_suites(bench).items():
         mine = [r for r in rows if r["task"] in tasks]
         n_ok = sum(r["success"] for r in mine)
         rate = n_ok / len(mine)
         ctx.count(f"suite_success_rate/{suite}", round(rate, 6))
+        if learned:   # a learned base's success is a result (reported per suite), not an acceptance test
+            ctx.require(f"successful base rollouts on suite {suite}", n_ok >= 1,
+                        f"suite {suite}: the learned base succeeded in 0/{len(mine)} rollouts; ULAP trains on "
+                        f"successful ones only (paper App. B)")
+            continue
         ctx.require(f"teacher success on suite {suite}", rate >= col["min_success_rate"],
                     f"suite {suite} ({len(tasks)} task(s)): teacher succeeded in {n_ok}/{len(mine)} = {rate:.1%}, "
                     f"below collect.min_success_rate {col['min_success_rate']:.0%}")

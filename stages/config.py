@@ -130,7 +130,7 @@ class LeRobotImport(Section):
 
 
 class Collect(Section):
-    policy: str = "teacher"                             # or remote:ws://host:port
+    policy: str = "teacher"                             # "learned" (the base stage's policy) or remote:ws://host:port
     attempts: int = Field(50, ge=1)                     # train-split attempts per task
     image_format: Literal["jpeg", "png"] = "jpeg"       # frames in the MCAP files
     min_success_rate: float = Field(0.9, ge=0, le=1)    # teacher acceptance per task
@@ -311,6 +311,28 @@ class Act(Section):
     max_train_examples: int = Field(0, ge=0)            # 0 = all; a seeded subset caps CPU time
 
 
+class Base(Section):
+    """The learned base policy of a chain (ulap/learned; the `base` stage), used when collect.policy =
+    "learned": a visuomotor chunk policy behaviour-cloned on `demos` scripted-teacher rollouts per task
+    (train-side initial states of set `demo_set`, audited against the eval states like the collect ones),
+    generating `chunk` actions per call from the two views, proprioception and the task only (README
+    "Learned base policies")."""
+    demos: int = Field(60, ge=1)                        # teacher demonstrations per task
+    demo_set: str = Field("demo", pattern=r"^[A-Za-z0-9_.-]+$")
+    architecture: Literal["mlp", "act"] = "mlp"         # ulap/learned/model.py (why: its docstring); act: ACT-style CVAE
+    size: Literal["base", "tiny"] = "base"             # ulap/learned/config.py ARCHITECTURES; tiny: tests and smoke
+    chunk: int = Field(48, ge=1, le=128)                # actions per call (paper App. F: up to 48 executed)
+    stride: int = Field(4, ge=1)                        # recorded frames / examples every `stride` control steps
+    epochs: int = Field(60, ge=1)
+    batch_size: int = Field(64, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    kl_weight: float = Field(10.0, ge=0)                # ACT's beta
+    seed: int = 0
+    threads: int = Field(2, ge=1)
+    max_train_examples: int = Field(0, ge=0)            # 0 = all; a seeded subset caps CPU time
+
+
 class ManifestSchema(Section):
     experiment: Experiment
     benchmark: Benchmark
@@ -326,9 +348,19 @@ class ManifestSchema(Section):
     claims: Claims = Claims()
     report: Report = Report()
     act: Act = Act()
+    base: Base = Base()
 
     @model_validator(mode="after")
     def _cross(self):
+        if self.collect.policy == "learned":
+            if self.collect.source != "simulator":
+                raise ValueError("collect.policy: 'learned' trains its base on simulator demonstrations; "
+                                 "expected collect.source = 'simulator'")
+            longest = max([self.benchmark.chunk_length, *self.evaluate.longer_chunks])
+            if longest > self.base.chunk:
+                raise ValueError(f"base.chunk: the learned base generates {self.base.chunk} actions per call, but "
+                                 f"the evaluation executes up to {longest} (benchmark.chunk_length / "
+                                 f"evaluate.longer_chunks); expected base.chunk >= {longest}")
         if not self.evaluate.tasks and self.evaluate.latency is None:   # with a latency block: latency runs only
             object.__setattr__(self.evaluate, "tasks",
                                [t for t in self.benchmark.tasks if t not in self.benchmark.exec_horizon])

@@ -21,6 +21,8 @@ from ulap.analysis.costs import (
 from ulap.io.tables import COMPARISON_COSTS, COSTS, EPISODES
 from ulap.jobs.profile import measure
 
+from stages.inputs import base_policy
+
 
 def run(ctx):
     p = ctx.params["costs"]
@@ -39,7 +41,7 @@ def run(ctx):
                 if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
     measured = measure({**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
                         "history_length": int(info.get("horizon", bench["chunk_length"])),   # train.horizon
-                        "policy": ctx.params["collect"]["policy"], "train_dir": str(ctx.input("train").path),
+                        "policy": base_policy(ctx), "train_dir": str(ctx.input("train").path),
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
                         "task_index": info["tasks"].index(init["task"]),
                         "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],

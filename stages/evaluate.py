@@ -32,6 +32,8 @@ from ulap.io.tables import (
 from ulap.jobs.evaluate import evaluate_episode, evaluation_items
 from ulap.sim.benchmark import get_benchmark
 
+from stages.inputs import base_policy
+
 
 def rt_cache_memory(ctx, info: dict, tasks: list[str]) -> str:
     """RT-Cache memory (paper App. B) of the training-split successful teacher episodes (partition 0's
@@ -91,7 +93,7 @@ def run(ctx):
     p = ctx.params
     memory = (lambda: rt_cache_memory(ctx, info, list(p["evaluate"]["tasks"])))
     calibration = (lambda: sp_vla_calibration(ctx, info, list(p["evaluate"]["tasks"]), records))
-    items, tasks_of, inits_of = evaluation_items(p["benchmark"], p["evaluate"], p["encode"], p["collect"]["policy"],
+    items, tasks_of, inits_of = evaluation_items(p["benchmark"], p["evaluate"], p["encode"], base_policy(ctx),
                                                  p["initial_states"]["eval_count"], info, records,
                                                  str(ctx.input("train").path), memory, calibration,
                                                  benchmark=p["benchmark"]["name"],

@@ -15,6 +15,9 @@ from __future__ import annotations
 from ulap.control.rollout import PolicyController, run_episode
 from ulap.io.episodes import episode_bytes
 from ulap.jobs.cache import cached
+from ulap.jobs.encode import encoder_for
+from ulap.learned.policy import LearnedBasePolicy
+from ulap.learned.train import load_base
 from ulap.policies.base import Policy
 from ulap.policies.benchmark_teachers import make_teacher
 from ulap.policies.registry import make_policy
@@ -48,10 +51,21 @@ def env_for(benchmark: str, task: str, camera_size: int, disturbances=None) -> S
     return cached("env", key, lambda: make_env(benchmark, task, int(camera_size), disturbances=dist))
 
 
+def learned_base(directory: str, chunk_length: int, env) -> LearnedBasePolicy:
+    """The `base` stage's learned base policy (ulap/learned), its checkpoint and frozen encoder loaded once
+    per process; bound to the env's action layout."""
+    ckpt = cached("learned_base", directory, lambda: load_base(directory))
+    encoder = encoder_for(ckpt.encoder, ckpt.grid, ckpt.backend, ckpt.theia_path)
+    return LearnedBasePolicy(ckpt, encoder, chunk_length, env.action)
+
+
 def build_policy(spec: str, chunk_length: int, env=None) -> Policy:
-    """`teacher` (in process; bound to `env` for non-robosuite benchmarks), `remote:ws://HOST:PORT`
-    (an openpi websocket server), or `served:NAME` (NAME served on loopback by a background server
-    thread of this process, spoken to over the wire)."""
+    """`teacher` (in process; bound to `env` for non-robosuite benchmarks), `learned:DIR` (the `base`
+    stage's learned base in DIR, in process), `remote:ws://HOST:PORT` (an openpi websocket server), or
+    `served:NAME` (NAME served on loopback by a background server thread of this process, spoken to
+    over the wire)."""
+    if spec.startswith("learned:"):
+        return learned_base(spec.removeprefix("learned:"), chunk_length, env)
     if spec.startswith(("groot:", "served-groot:")):  # GR00T ZeroMQ servers (ulap/remote/groot.py)
         return build_groot_policy(spec, chunk_length)
     if spec.startswith("served:"):

@@ -1,0 +1,96 @@
+"""`base` stage: the chain's learned base policy (ulap/learned), when collect.policy = "learned".
+
+Scripted-teacher demonstrations on `base.demo_set` initial states (MCAP per episode, as `collect` writes
+them), their frozen-encoder features (the encode settings ULAP reads), and behaviour cloning of the
+ACT-style base on the successful ones. Any other collect.policy writes only base.json
+{"enabled": false}: the chain's VLA is a scripted teacher or a remote server.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+
+import numpy as np
+
+from ulap.io.tables import COLLECT_EPISODES, write_csv
+from ulap.jobs.collect import collect_episode
+from ulap.jobs.encode import encode_episode
+from ulap.learned.config import BaseTrainSettings, act_baseline_width
+from ulap.learned.train import CURVE_COLUMNS, FORMAT, META, load_base, save_base, train_base
+from ulap.training.checkpoint import selected_row
+from ulap.training.dataset import build_examples, compute_stats
+
+from stages.collect import episode_items, teacher_suites, write_episodes
+
+
+def run(ctx):
+    p = ctx.params
+    bench, base, enc = p["benchmark"], p["base"], p["encode"]
+    if p["collect"]["policy"] != "learned":
+        (ctx.out / META).write_text(json.dumps({"format": FORMAT, "enabled": False}, sort_keys=True) + "\n")
+        ctx.count("enabled", 0)
+        return
+    tasks = list(bench["tasks"])
+    items = [dict(i, stride=base["stride"]) for i in
+             episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
+    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations"), "demos")
+    COLLECT_EPISODES.write(ctx.out / "demos.csv", rows)
+    (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
+    ctx.check("demonstrations", len(tasks) * base["demos"], len(rows))
+    for suite, members in teacher_suites(bench).items():
+        mine = [r for r in rows if r["task"] in members]
+        rate = sum(r["success"] for r in mine) / len(mine)
+        ctx.count(f"demo_success_rate/{suite}", round(rate, 6))
+
+    ok = [r for r in rows if r["success"] == 1]
+    feats = ctx.map(encode_episode, [{"path": str(ctx.out / r["file"]), "encoder": enc["encoder"], "grid": enc["grid"],
+                                      "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
+                    desc="demonstration features")
+    index = {t: i for i, t in enumerate(tasks)}
+    episodes = [dict(f, task_index=index[r["task"]], episode_id=r["init_id"], success=True) for r, f in zip(ok, feats)]
+    for r, f in zip(ok, feats):
+        ctx.check(f"frames of {r['init_id']}", r["frames"], len(f["frame_steps"]))
+    ex = build_examples(episodes, base["chunk"], base["stride"], pad_history=True)
+    del feats, episodes
+    settings = BaseTrainSettings(epochs=base["epochs"], batch_size=base["batch_size"], lr=base["lr"],
+                                 weight_decay=base["weight_decay"], kl_weight=base["kl_weight"], seed=base["seed"],
+                                 threads=base["threads"], max_train_examples=base["max_train_examples"])
+
+    def progress(row):
+        print(f"[base] epoch {row['epoch']}/{row['epochs']} train l1 {row['train_l1']:.4f} val l1 {row['val_l1']:.4f} "
+              f"({row['seconds']:.0f} s) selected {row['selected_epoch']}", file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    trained = train_base(ex, base["architecture"], base["size"], settings, tasks, progress=progress)
+    part = trained.partition
+    seconds = time.perf_counter() - t0
+    save_base(ctx.out, trained, encoder=dict(enc), benchmark=bench["name"],
+              extra={"demos_per_task": base["demos"], "demo_set": base["demo_set"], "size": base["size"],
+                     "stride": base["stride"],
+                     "train_settings": settings.to_dict()})
+    cols = [c for c in CURVE_COLUMNS if c != "seconds"]
+    write_csv(ctx.out / "curves.csv", cols, [{c: r[c] for c in cols} for r in trained.curves])
+    (ctx.out / "timing.json").write_text(json.dumps({"train_seconds": seconds, "epoch_seconds":
+                                                     [r["seconds"] for r in trained.curves]}, indent=1) + "\n")
+    ctx.mark_volatile("timing.json")
+
+    again = load_base(ctx.out)
+    ctx.check("base stats from the training partition", compute_stats(ex, part.train).to_dict(),
+              again.trained.stats.to_dict())
+    best = selected_row(trained.curves, "val_l1")
+    ctx.check("base selected epoch = argmin validation L1", best["epoch"], again.trained.selected_epoch)
+    if base["architecture"] == "act" and base["size"] != "tiny":
+        ctx.require("base wider than the ACT baseline", again.trained.config.dim_model > act_baseline_width(),
+                    f"width {again.trained.config.dim_model} <= the ACT baseline's {act_baseline_width()}")
+    ctx.check("base chunk = base.chunk", base["chunk"], again.chunk)
+    ctx.count("enabled", 1)
+    ctx.count("parameters", again.parameters())
+    ctx.count("chunk", again.chunk)
+    ctx.count("demonstrations/successful", len(ok))
+    ctx.count("examples/train", int(len(ex.rows(part.train))))
+    ctx.count("examples/val", int(len(ex.rows(part.val))))
+    ctx.count("selected_epoch", again.trained.selected_epoch)
+    ctx.count("val_l1", best["val_l1"] if math.isfinite(best["val_l1"]) else None)
+    ctx.count("frames", int(np.sum([r["frames"] for r in ok])) if ok else 0)
