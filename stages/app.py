@@ -57,6 +57,13 @@ def encoder_weights(params) -> list[str]:
     return [str(Path(list(spec.submodule_search_locations)[0]) / "models")]
 
 
+def base_encoder_weights(params) -> list[str]:
+    """The packaged weights of a learned base's own frozen encoder (none without a learned base)."""
+    if params["collect"]["policy"] != "learned":
+        return []
+    return encoder_weights({"encode": {"encoder": params["base"]["encoder"]}})
+
+
 def export_report(artifact: Path, reports: Path) -> None:
     """Copy the report into reports/<manifest>/ (the artifact stays the source of truth)."""
     reports.mkdir(parents=True, exist_ok=True)
@@ -86,8 +93,8 @@ def export_variants(artifact: Path, reports: Path) -> None:
 STAGES = [
     Stage("base", "stages.base:run",
           params=BENCH + ("benchmark.suite", "initial_states.train_seed", "initial_states.train_placement",
-                          "collect.policy", "collect.image_format", "base") + ENCODER + ("encode.backend",),
-          data_paths=encoder_weights,
+                          "collect.policy", "collect.image_format", "base"),
+          data_paths=base_encoder_weights,
           description="the learned base policy (collect.policy = \"learned\"): teacher demonstrations, behaviour cloning"),
     Stage("collect", "stages.collect:run", deps=("base",),
           params=BENCH + ("benchmark.suite", "initial_states.train_set", "initial_states.train_seed", "initial_states.train_placement",

@@ -1,7 +1,7 @@
 """`base` stage: the chain's learned base policy (ulap/learned), when collect.policy = "learned".
 
 Scripted-teacher demonstrations on `base.demo_set` initial states (MCAP per episode, as `collect` writes
-them), their frozen-encoder features (the encode settings ULAP reads), and behaviour cloning of the
+them), their features from the base's own frozen encoder (base.encoder / grid / backend), and behaviour cloning of the
 ACT-style base on the successful ones. Any other collect.policy writes only base.json
 {"enabled": false}: the chain's VLA is a scripted teacher or a remote server.
 """
@@ -27,7 +27,8 @@ from stages.collect import episode_items, teacher_suites, write_episodes
 
 def run(ctx):
     p = ctx.params
-    bench, base, enc = p["benchmark"], p["base"], p["encode"]
+    bench, base = p["benchmark"], p["base"]
+    enc = {"encoder": base["encoder"], "grid": base["grid"], "backend": base["backend"], "theia_path": ""}
     if p["collect"]["policy"] != "learned":
         (ctx.out / META).write_text(json.dumps({"format": FORMAT, "enabled": False}, sort_keys=True) + "\n")
         ctx.count("enabled", 0)

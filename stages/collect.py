@@ -6,8 +6,8 @@ import json
 import os
 from pathlib import Path
 
-from ulap.io.tables import COLLECT_EPISODES
-from ulap.jobs.collect import collect_episode
+from ulap.io.tables import COLLECT_EPISODES, write_csv
+from ulap.jobs.collect import collect_episode, interleaving_job
 from ulap.jobs.lerobot_import import import_dataset
 from ulap.sim.benchmark import get_benchmark
 
@@ -71,6 +71,30 @@ def run(ctx):
     ctx.count("episodes", len(rows))
     ctx.count("successes", sum(r["success"] for r in rows))
     ctx.count("frames", sum(r["frames"] for r in rows))
+    if col["policy"] == "teacher" and col["interleaving_states"]:
+        check_interleaving(ctx)
+
+
+def check_interleaving(ctx) -> None:
+    """The teacher must take over after another policy acted (ulap/control/interleaving.py): per task,
+    the nudged teacher on the local decisions at rho 0.5 and 0.75 matches VLA-only within one episode on
+    the chain's first collect.interleaving_states train initial states."""
+    bench, init, col = ctx.params["benchmark"], ctx.params["initial_states"], ctx.params["collect"]
+    items = [{"benchmark": bench["name"], "task": t, "split": init["train_set"], "states": col["interleaving_states"],
+              "base_seed": init["train_seed"], "placement": init["train_placement"],
+              "chunk_length": bench["chunk_length"], "exec_horizon": bench["exec_horizon"].get(t, bench["chunk_length"]),
+              "disturbances": dict(bench["disturbances"]) if bench["disturbances"] else None} for t in bench["tasks"]]
+    results = ctx.map(interleaving_job, items, desc="interleaving check")
+    conditions = list(results[0]["successes"]) if results else []
+    write_csv(ctx.out / "interleaving.csv", ["task", "episodes", *conditions, "passed"],
+              [{"task": r["task"], "episodes": r["episodes"], **r["successes"], "passed": int(r["passed"])}
+               for r in results])
+    for r in results:
+        got = ", ".join(f"{c} {n}/{r['episodes']}" for c, n in r["successes"].items())
+        ctx.count(f"interleaving/{r['task']}", dict(r["successes"]))
+        ctx.require(f"teacher interleaving on {r['task']}", r["passed"],
+                    f"{r['task']}: nudged teacher on the local decisions: {got}; a rho trails VLA-only by more "
+                    f"than one episode (the teacher cannot take over after another policy acted)")
 
 
 def teacher_suites(bench: dict) -> dict[str, list[str]]:

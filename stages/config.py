@@ -134,6 +134,7 @@ class Collect(Section):
     attempts: int = Field(50, ge=1)                     # train-split attempts per task
     image_format: Literal["jpeg", "png"] = "jpeg"       # frames in the MCAP files
     min_success_rate: float = Field(0.9, ge=0, le=1)    # teacher acceptance per task
+    interleaving_states: int = Field(3, ge=0)           # teacher chains: nudged-teacher check states per task (0: off)
     source: str = "simulator"                           # or "lerobot:PATH": import a LeRobot dataset's episodes
     lerobot: LeRobotImport | None = None                # its feature mapping ([collect.lerobot])
 
@@ -320,6 +321,11 @@ class Base(Section):
     demos: int = Field(60, ge=1)                        # teacher demonstrations per task
     demo_set: str = Field("demo", pattern=r"^[A-Za-z0-9_.-]+$")
     architecture: Literal["mlp", "act"] = "mlp"         # ulap/learned/model.py (why: its docstring); act: ACT-style CVAE
+    # the base's own frozen vision encoder (a VLA's vision tower is not ULAP's: ULAP's encoder ablations
+    # leave the base alone); the embedded default is ULAP's default encoder
+    encoder: Literal["efficientnet-lite0", "efficientnet-lite2"] = "efficientnet-lite0"
+    grid: Literal[1, 7, 14] = 7
+    backend: Literal["torch", "onnx"] = "onnx"
     size: Literal["base", "tiny"] = "base"             # ulap/learned/config.py ARCHITECTURES; tiny: tests and smoke
     chunk: int = Field(48, ge=1, le=128)                # actions per call (paper App. F: up to 48 executed)
     stride: int = Field(4, ge=1)                        # recorded frames / examples every `stride` control steps

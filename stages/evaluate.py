@@ -30,6 +30,7 @@ from ulap.io.tables import (
     TIMING,
 )
 from ulap.jobs.evaluate import evaluate_episode, evaluation_items
+from ulap.predictor.model import ULAPConfig, config_parameters
 from ulap.sim.benchmark import get_benchmark
 
 from stages.inputs import base_policy
@@ -87,6 +88,26 @@ def act_checkpoint(ctx, info: dict) -> str:
     return str(art.path)
 
 
+def base_summary(ctx) -> dict | None:
+    """What the report says of a learned base (None for a teacher or remote VLA): architecture, size,
+    parameters, generated chunk, demonstrations and how it was trained (the base stage's counts)."""
+    art = ctx.input("base")
+    meta = json.loads(art.file("base.json").read_text())
+    if not meta.get("enabled"):
+        return None
+    c = art.counts
+    return {"architecture": meta["architecture"], "size": meta["size"], "parameters": meta["parameters"],
+            "chunk": meta["chunk"], "demos_per_task": meta["demos_per_task"],
+            "epochs": meta["train_settings"]["epochs"], "selected_epoch": meta["selected_epoch"],
+            "train_examples": c["examples/train"], "val_l1": c["val_l1"],
+            "demo_success_rate": {k.split("/", 1)[1]: v for k, v in c.items() if k.startswith("demo_success_rate/")}}
+
+
+def ulap_parameters(member_json) -> int:
+    """Trainable parameters of one ULAP member (paper §3: ~1.9 M), counted on a model built from its config."""
+    return config_parameters(ULAPConfig.from_dict(json.loads(member_json.read_text())["config"], str(member_json)))
+
+
 def run(ctx):
     info = json.loads(ctx.input("train").file("train.json").read_text())
     records = json.loads(ctx.input("audit").file("eval_states.json").read_text())
@@ -124,7 +145,9 @@ def run(ctx):
         "name": p["benchmark"]["name"], "suite": p["benchmark"]["suite"], "suite_of": suite_of,
         "eval_placement": p["initial_states"]["eval_placement"], "policy": p["collect"]["policy"],
         "disturbances": disturbances(p) is not None, "members": info["members"],
-        "chunk_length": p["benchmark"]["chunk_length"]}, indent=1, sort_keys=True) + "\n")
+        "chunk_length": p["benchmark"]["chunk_length"], "base": base_summary(ctx),
+        "ulap_parameters": ulap_parameters(ctx.input("train").file("members/0/member.json"))},
+        indent=1, sort_keys=True) + "\n")
     COMPARE.write(ctx.out / "compare.csv", compare)
     LATENCY.write(ctx.out / "latency.csv", latency)
     LONGER_CHUNK.write(ctx.out / "longer_chunk.csv", longer)

@@ -105,18 +105,43 @@ def test_real_robot_rows_follow_the_papers_formula():
     assert st["so101 (OOD)"]["status"] == REPRODUCED      # 9/10 vs 9/10 kept
 
 
+LEARNED = {"name": "robosuite", "suite": "", "eval_placement": "id", "policy": "learned", "suite_of": {"t": "static"},
+           "chunk_length": 16, "base": {"architecture": "mlp", "parameters": 5_900_000, "chunk": 48, "demos_per_task": 50,
+                    "epochs": 60, "selected_epoch": 26, "train_examples": 782, "val_l1": 0.36,
+                    "demo_success_rate": {"static": 1.0}}}
+
+
 def test_findings_mark_reproduced_not_reproduced_and_not_testable():
-    ch = chain(compare=[{"task": "ALL", "family_a": "single", "family_b": "ensemble", "episodes": 20,
-                         "successes_a": 19, "successes_b": 20, "holm_p": 1.0}],
-               longer=[{"exec_horizon": 32, "success_rate": 0.9, "call_reduction": 0.5}])
-    got = {f["finding"]: f["status"] for f in findings([ch])}
-    assert got[">= 95 % retention with >= 45 % fewer VLA calls"] == REPRODUCED
-    assert got["the ensemble adds success on average across fractions"] == REPRODUCED
-    assert got["local prediction beats longer open-loop chunks"] == REPRODUCED        # 95 % vs 90 % at 50 %
-    assert got["under VLA delay, VLA-ULAP raises success"] == NOT_TESTABLE
-    flat = chain(longer=[{"exec_horizon": 32, "success_rate": 0.95, "call_reduction": 0.5}])
-    assert {f["finding"]: f["status"] for f in findings([flat])}["local prediction beats longer open-loop chunks"] \
-        == NOT_REPRODUCED
+    longer = dict(SPEC, longer_32=("longer_chunk", None, [(1, 5)] * 6 + [(0, 5)] * 14))   # 30 % at 50 % fewer calls
+    ch = chain(bench=LEARNED, spec=longer,
+               compare=[{"task": "ALL", "family_a": "single", "family_b": "ensemble", "episodes": 20,
+                         "successes_a": 19, "successes_b": 20, "holm_p": 1.0}])
+    got = {f["finding"]: f for f in findings([ch])}
+    assert got[">= 95 % retention with >= 45 % fewer VLA calls"]["status"] == REPRODUCED
+    assert got["the ensemble adds success on average across fractions"]["status"] == REPRODUCED
+    lc = got["local prediction beats longer open-loop chunks"]
+    assert lc["status"] == REPRODUCED and "exact McNemar 13:0 of 20 pairs" in lc["ours"]   # 95 % vs 30 % at 50 %
+    assert got["under VLA delay, VLA-ULAP raises success"]["status"] == NOT_TESTABLE
+    flat = chain(bench=LEARNED, spec=dict(SPEC, longer_32=("longer_chunk", None, [(1, 5)] * 18 + [(0, 5)] * 2)))
+    (f,) = [f for f in findings([flat]) if f["finding"] == "local prediction beats longer open-loop chunks"]
+    assert f["status"] == NOT_REPRODUCED     # 95 % vs 90 %: not significant
+    # a scripted teacher plans on an exact simulator copy: not testable, its H' numbers shown
+    (t,) = [f for f in findings([chain(spec=longer)]) if f["finding"] == "local prediction beats longer open-loop chunks"]
+    assert t["status"] == NOT_TESTABLE and "exact simulator copy" in t["ours"] and "longer_32" not in t["ours"]
+    assert "32 30.0% at 50.0% fewer calls" in t["ours"]
+
+
+def test_a_learned_base_below_half_is_reported_not_used_for_retention():
+    weak = dict(SPEC, vla_only=("vla_only", None, [(1, 10)] * 8 + [(0, 10)] * 12))
+    (f,) = [f for f in findings([chain(bench=LEARNED, spec=weak)]) if f["finding"].startswith(">= 95 %")]
+    assert f["status"] == NOT_TESTABLE and "static (40.0%)" in f["ours"]
+    from ulap.report.overview import base_rows
+    (row,) = base_rows([chain(bench=LEARNED, spec=weak)])
+    assert row["retention_claims"] == "not used: static below 50 %" and row["vla_only_by_suite"] == "static 8/20"
+    assert row["base_policy"] == "learned mlp (5.9 M)"
+    assert chain_label("", LEARNED).endswith("learned base")
+
+
     # the dominance finding covers every prior method run, ACT included (paper §4.2: all three alternatives)
     act = dict(SPEC, **{"act_rho0.8": ("act", "0.8", [(1, 2)] * 20), "sp_vla_x8": ("sp_vla", None, [(1, 9)] * 18 + [(0, 9)] * 2)})
     (dom,) = [f for f in findings([chain(spec=act)]) if f["finding"].startswith("VLA-ULAP dominates")]

@@ -1,7 +1,8 @@
-"""`ulap serve --policy NAME [--host 127.0.0.1] [--port P] [--chunk-length H]`.
+"""`ulap serve --policy NAME [--host 127.0.0.1] [--port P] [--chunk-length H] [--checkpoint DIR]`.
 
-NAME is a registered policy (`ulap.policies.registry.make_policy(NAME, **kw)`, imported lazily)
-or `module:callable` for a user's own Policy factory. Loopback by default (the protocol has no
+NAME is a registered policy (`ulap.policies.registry.make_policy(NAME, **kw)`, imported lazily),
+`learned` (the `base` stage's learned base policy in `--checkpoint DIR`, ulap/learned/serve.py), or
+`module:callable` for a user's own Policy factory. Loopback by default (the protocol has no
 authentication). Prints the bound URL on stderr, serves until SIGINT/SIGTERM, exits 0.
 """
 from __future__ import annotations
@@ -17,6 +18,9 @@ from ulap.policies.registry import make_policy
 from ulap.remote.server import DEFAULT_MAX_REQUEST_BYTES, PolicyServer, one_line
 
 _LOOPBACK = ("127.0.0.1", "localhost", "::1")
+# Served names whose factory lives outside ulap.policies (its registry cannot import them: they import
+# ulap.policies themselves); resolved as `module:callable`, so torch loads only when they are served.
+NAMED = {"learned": "ulap.learned.serve:learned_base_policy"}
 
 
 def _registry_make_policy(name: str, **kw):
@@ -25,7 +29,8 @@ def _registry_make_policy(name: str, **kw):
 
 def resolve_factory(name: str, kwargs: dict,
                     make_policy: Callable[..., object] | None = None) -> Callable[[], object]:
-    """A zero-argument factory for policy NAME (`module:callable` or a registry name)."""
+    """A zero-argument factory for policy NAME (`module:callable`, a NAMED one or a registry name)."""
+    name = NAMED.get(name, name)
     if ":" in name:
         module, _, attr = name.partition(":")
         try:
@@ -45,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
     p.add_argument("--port", type=int, default=8000, help="port (0 = any free port)")
     p.add_argument("--chunk-length", type=int, default=None, help="H, passed to the policy")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory, passed to the policy "
+                   "(--policy learned: the `base` stage's artifact holding base.json)")
     p.add_argument("--max-request-bytes", type=int, default=DEFAULT_MAX_REQUEST_BYTES)
     p.add_argument("--max-workers", type=int, default=4, help="concurrent inferences")
     return p
@@ -60,6 +67,8 @@ def cli_main(argv: list[str] | None = None, *, make_policy: Callable[..., object
     except SystemExit as exc:
         return int(exc.code or 0)
     kwargs = {} if args.chunk_length is None else {"chunk_length": args.chunk_length}
+    if args.checkpoint is not None:
+        kwargs["checkpoint"] = args.checkpoint
     if args.host not in _LOOPBACK:
         print(f"ulap serve: warning: binding {args.host} exposes the policy without "
               f"authentication", file=sys.stderr)

@@ -20,6 +20,7 @@ from ulap.learned.policy import LearnedBasePolicy
 from ulap.learned.train import load_base
 from ulap.policies.base import Policy
 from ulap.policies.benchmark_teachers import make_teacher
+from ulap.control.interleaving import nudged_teacher_check, record_seeds
 from ulap.policies.registry import make_policy
 from ulap.remote.client import InfrastructureError, RemotePolicy
 from ulap.remote.groot import build_groot_policy
@@ -146,3 +147,15 @@ def collect_episode(item: dict) -> dict:
            "infra_retries": retries}
     data = episode_bytes(episode, image_format=item.get("image_format", "jpeg"))
     return {"row": row, "mcap": data, "record": record}
+
+
+def interleaving_job(item: dict) -> dict:
+    """The nudged-teacher interleaving check (ulap/control/interleaving.py) of one task on its chain's
+    first `states` train initial states: successes of VLA-only and of rho 0.5 / 0.75 with the teacher's own
+    chunk, nudged, on the local decisions."""
+    seeds = record_seeds(item["benchmark"], item["task"], item["split"], item["states"], item["base_seed"],
+                         item["placement"])
+    check = nudged_teacher_check(item["benchmark"], item["task"], seeds, item["chunk_length"],
+                                 item["exec_horizon"], item.get("disturbances"), placement=item["placement"])
+    return {"task": item["task"], "episodes": check.episodes, "successes": dict(check.successes),
+            "passed": check.passed()}

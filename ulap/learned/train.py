@@ -236,6 +236,15 @@ class BaseCheckpoint:
         return self.trained.parameters()
 
 
+def _load_problem(e: BaseException) -> str:
+    """One line of a loading error: torch's load_state_dict heads its list of problems with a generic
+    "Error(s) in loading state_dict for X:" line, so the first problem is shown instead."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    if len(lines) > 1 and lines[0].startswith("Error(s) in loading"):
+        return lines[1]
+    return lines[0] if lines else type(e).__name__
+
+
 def load_base(directory) -> BaseCheckpoint:
     d = Path(directory)
     meta = read_meta(d)
@@ -250,14 +259,25 @@ def load_base(directory) -> BaseCheckpoint:
     if arch not in ARCHITECTURES:
         raise BaseError(f"{where}: architecture: expected one of {list(ARCHITECTURES)}, got {arch!r}")
     if arch == "act":
-        t = load_act(d / MODEL_DIR)
+        # ACT's own loader raises ACTError / KeyError / TypeError, and its weights are only checked
+        # against the config when the network is built: both become this checkpoint's one-line BaseError.
+        try:
+            t = load_act(d / MODEL_DIR)
+            t.build_model()
+        except RuntimeError as e:
+            raise BaseError(f"{d / MODEL_DIR}: weights do not fit its config ({_load_problem(e)})") from None
+        except (ValueError, KeyError, TypeError) as e:
+            raise BaseError(f"{d / MODEL_DIR}: {_load_problem(e)}") from None
         trained = TrainedBase("act", t.config, t.stats, t.state_dict, t.tasks, [], t.selected_epoch, t.partition)
     else:
         try:
             config = ChunkMLPConfig(**meta["config"])
         except (TypeError, ValueError, KeyError) as e:
             raise BaseError(f"{where}: config: {e}") from None
-        stats = NormStats.from_dict(meta.get("stats"), f"{where}: stats", config.action_dim, config.proprio_dim)
+        try:
+            stats = NormStats.from_dict(meta.get("stats"), f"{where}: stats", config.action_dim, config.proprio_dim)
+        except ValueError as e:
+            raise BaseError(str(e)) from None
         if not (d / WEIGHTS).is_file():
             raise BaseError(f"{d / WEIGHTS}: missing (the base's weights)")
         trained = TrainedBase("mlp", config, stats, load_file(str(d / WEIGHTS)), list(meta.get("tasks", [])), [],
@@ -265,9 +285,12 @@ def load_base(directory) -> BaseCheckpoint:
         try:
             trained.build_model()
         except RuntimeError as e:
-            raise BaseError(f"{d / WEIGHTS}: weights do not fit {where}'s config ({str(e).splitlines()[0]})") from None
+            raise BaseError(f"{d / WEIGHTS}: weights do not fit {where}'s config ({_load_problem(e)})") from None
     if trained.chunk != meta.get("chunk") or trained.tasks != meta.get("tasks"):
         raise BaseError(f"{where}: chunk / tasks differ from the weights' config")
+    if len(trained.tasks) != trained.config.num_tasks:     # task ids index the network's task embedding
+        raise BaseError(f"{where}: tasks: {len(trained.tasks)} listed, the network embeds "
+                        f"{trained.config.num_tasks}")
     return BaseCheckpoint(d, trained, str(enc["encoder"]), int(enc["grid"]), str(enc["backend"]),
                           str(enc.get("theia_path") or ""), str(meta.get("benchmark", "")))
 

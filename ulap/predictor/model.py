@@ -333,6 +333,12 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
+def config_parameters(config: ULAPConfig) -> int:
+    """Trainable parameters of a ULAP of this config (paper §3: ~1.9 M), counted without allocating weights."""
+    with torch.device("meta"):
+        return count_parameters(ULAP(config))
+
+
 def parameter_breakdown(model: ULAP) -> dict[str, int]:
     """Trainable parameters per block: trunk / state_mlp / head (Fig. 2 split) and total (state_mlp 0
     without the state MLP)."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from fractions import Fraction
 
+from ulap.analysis.stats import discordant_counts, mcnemar_exact
 from ulap.analysis.summary import PRIOR_METHODS, RETENTION_BAR
 from ulap.report.render import format_value, parse_markdown_tables
 from ulap.report.sections import table
@@ -45,7 +46,34 @@ def chain_label(name: str, bench: dict) -> str:
         label += f" ({bench['eval_placement'].upper()} placements)"
     if bench.get("disturbances"):
         label += ", disturbed"
+    if bench.get("base"):
+        label += ", learned base"
     return label
+
+
+def base_policy_name(bench: dict) -> str:
+    """The main table's base-policy cell: the scripted teacher, a learned base (architecture, parameters) or
+    the remote policy spec."""
+    base = bench.get("base")
+    if base:
+        return f"learned {base['architecture']} ({base['parameters'] / 1e6:.1f} M)"
+    policy = bench.get("policy", "")
+    return "scripted teacher" if policy == "teacher" else policy
+
+
+MIN_BASE_SUCCESS = 0.5   # a learned base below this on a suite is reported, not used for retention claims
+
+
+def weak_suites(ch: "Chain") -> dict[str, float]:
+    """Suites where a learned base's VLA-only success is below MIN_BASE_SUCCESS: suite -> success."""
+    if not ch.bench.get("base"):
+        return {}
+    suite_of = ch.bench.get("suite_of") or {}
+    agg: dict[str, list[int]] = {}
+    for e in ch.episodes:
+        if e["family"] == "vla_only":
+            agg.setdefault(suite_of.get(e["task"], e["task"]), []).append(int(e["success"]))
+    return {s: sum(v) / len(v) for s, v in sorted(agg.items()) if sum(v) / len(v) < MIN_BASE_SUCCESS}
 
 
 # ---- metrics straight from episode rows -------------------------------------------------------
@@ -92,7 +120,7 @@ def main_rows(chains: list[Chain]) -> list[dict]:
         ref = next((s for s in st.values() if s["family"] == "vla_only"), None)
         if ref is None:      # no grid in this chain (latency-aware runs only)
             continue
-        row = {"benchmark": ch.label, "base_policy": ch.bench.get("policy", ""), "chain": ch.name,
+        row = {"benchmark": ch.label, "base_policy": base_policy_name(ch.bench), "chain": ch.name,
                "episodes": ref["n"], "vla_only_success": ref["success_rate"]}
         for fam in ("single", "ensemble"):
             c = select(st, fam)
@@ -164,6 +192,39 @@ def _matched_single(st: dict[str, dict], call_reduction: float) -> str | None:
     return match[0][1] if match else None
 
 
+BASES = [("benchmark", "text"), ("base_policy", "text"), ("parameters", "int"), ("ulap_parameters", "int"),
+         ("generated_chunk", "int"), ("demos_per_task", "int"), ("teacher_demo_success", "text"), ("epochs", "text"),
+         ("train_examples", "int"), ("val_l1", "fixed:4"), ("vla_only_by_suite", "text"), ("retention_claims", "text")]
+
+
+def base_rows(chains: list[Chain]) -> list[dict]:
+    """One row per chain: its base policy (paper §4.1: rows = benchmark x base policy) with what a learned
+    base is (parameters beside ULAP's, chunk it generates, demonstrations and training) and its VLA-only
+    success per suite; a learned base below 50 % on a suite is not used for retention claims."""
+    rows = []
+    for ch in chains:
+        suite_of = ch.bench.get("suite_of") or {}
+        agg: dict[str, list[int]] = {}
+        for e in ch.episodes:
+            if e["family"] == "vla_only":
+                agg.setdefault(suite_of.get(e["task"], e["task"]), []).append(int(e["success"]))
+        if not agg:
+            continue
+        by_suite = "; ".join(f"{s} {sum(v)}/{len(v)}" for s, v in sorted(agg.items()))
+        base, weak = ch.bench.get("base") or {}, weak_suites(ch)
+        rows.append({"benchmark": ch.label, "base_policy": base_policy_name(ch.bench),
+                     "parameters": base.get("parameters"), "ulap_parameters": ch.bench.get("ulap_parameters"),
+                     "generated_chunk": base.get("chunk", ch.bench.get("chunk_length")),
+                     "demos_per_task": base.get("demos_per_task"),
+                     "teacher_demo_success": "; ".join(f"{k} {_pct(v)}" for k, v in
+                                                       sorted(base.get("demo_success_rate", {}).items())),
+                     "epochs": f"{base['selected_epoch']} of {base['epochs']}" if base else "",
+                     "train_examples": base.get("train_examples"), "val_l1": base.get("val_l1"),
+                     "vla_only_by_suite": by_suite,
+                     "retention_claims": ("not used: " + ", ".join(weak) + " below 50 %") if weak else "used"})
+    return rows
+
+
 # ---- the paper's findings beside ours ----------------------------------------------------------
 FINDINGS = [("finding", "text"), ("benchmark", "text"), ("paper", "text"), ("ours", "text"), ("status", "text")]
 
@@ -176,7 +237,8 @@ def _pct(x) -> str:
 PAPER_MIN_REDUCTION = 0.453       # §4.1: 45.3-77.3 % fewer VLA calls at >= 95 % retention, lowest benchmark
 PAPER_RETENTION = "95.0-98.5 % retention at 45.3-77.3 % fewer calls (four benchmarks)"
 PAPER_ENSEMBLE = "mean +0.99 pp (GR00T), +0.68 pp (VLA-JEPA)"        # §4.1, over nine fractions
-PAPER_LONGER = "VLA-ULAP above every H' at matched call reduction (App. F)"
+PAPER_LONGER = ("SmolVLA on LIBERO: H 20 -> 50 open loop 64.88 % -> 50.25 % at 53.4 % fewer calls; VLA-ULAP "
+                "65.00 % at 56.9 % (App. F)")
 PAPER_DOMINANCE = ("a better observed frontier than ACT, SP-VLA and RT-Cache "
                    "(LIBERO x VLA-JEPA)")                                  # §4.2, Fig. jepa-spvla
 PAPER_LATENCY_GAIN = "+11.0 / +15.5 pp (LIBERO-Safety, two tasks)"       # §4.5, Table ulap-safety
@@ -190,6 +252,11 @@ def _finding(finding: str, benchmark: str, paper: str, ours: str, reproduced: bo
 
 
 def _retention_finding(ch: Chain, st: dict) -> dict:
+    weak = weak_suites(ch)
+    if weak:
+        return _finding(">= 95 % retention with >= 45 % fewer VLA calls", ch.label, PAPER_RETENTION,
+                        "learned base below 50 % VLA-only success on " + ", ".join(
+                            f"{s} ({_pct(v)})" for s, v in weak.items()) + ": not used for retention claims", None)
     best = [(st[c]["call_reduction"], fam, c) for fam in ("single", "ensemble") if (c := select(st, fam))]
     if not best:
         return _finding(">= 95 % retention with >= 45 % fewer VLA calls", ch.label, PAPER_RETENTION,
@@ -210,18 +277,49 @@ def _ensemble_finding(ch: Chain) -> dict | None:
                     f"mean {format_value(mean, 'pp:2')} over {len(gains)} fractions (min Holm p {low_p:.2g})", mean > 0)
 
 
-def _longer_finding(ch: Chain, st: dict) -> dict | None:
-    if not ch.longer:
-        return None
-    h = max(ch.longer, key=lambda r: r["exec_horizon"])
-    c = _matched_single(st, h["call_reduction"])
-    if c is None:
-        return None
-    scenes = " (disturbed scenes)" if ch.bench.get("disturbances") else " (static scenes)"
-    return _finding("local prediction beats longer open-loop chunks", ch.label, PAPER_LONGER,
-                    f"{c} {_pct(st[c]['success_rate'])} at {_pct(st[c]['call_reduction'])} vs H'={h['exec_horizon']} "
-                    f"{_pct(h['success_rate'])} at {_pct(h['call_reduction'])}{scenes}",
-                    st[c]["success_rate"] > h["success_rate"])
+def _paired(ch: Chain, a: str, b: str) -> tuple[int, int, int]:
+    """(pairs, b_count, c_count) of conditions a and b over the initial states both ran (exact McNemar)."""
+    out = {c: {(e["task"], e["init_id"]): int(e["success"]) for e in ch.episodes if e["condition"] == c} for c in (a, b)}
+    keys = sorted(set(out[a]) & set(out[b]))
+    wins_a, wins_b = discordant_counts([out[a][k] for k in keys], [out[b][k] for k in keys])
+    return len(keys), wins_a, wins_b
+
+
+def _longer_findings(ch: Chain, st: dict) -> list[dict]:
+    """Paper App. F on this chain. A scripted teacher plans on an exact copy of the simulator, so its long
+    chunks do not go stale: not testable, its H' numbers shown. A learned base: each H' against the
+    single-predictor point with the smallest call reduction at least as large, exact McNemar over the
+    shared initial states; reproduced when VLA-ULAP succeeds more often with p < ALPHA."""
+    longer = [c for c, s in st.items() if s["family"] == "longer_chunk"]
+    if not longer:
+        return []
+    scenes = "disturbed" if ch.bench.get("disturbances") else "static"
+    ref = next((c for c, s in st.items() if s["family"] == "vla_only"), None)
+    if not ch.bench.get("base"):
+        shown = ([f"H'={ch.bench.get('chunk_length', '')} {_pct(st[ref]['success_rate'])}"] if ref else []) + [
+            f"{c.removeprefix('longer_')} {_pct(st[c]['success_rate'])} at {_pct(st[c]['call_reduction'])} fewer calls"
+            for c in sorted(longer, key=lambda c: st[c]["call_reduction"] or 0)]
+        return [_finding("local prediction beats longer open-loop chunks", ch.label, PAPER_LONGER,
+                         f"teacher alone ({scenes}): " + "; ".join(shown) + " -- the teacher plans on an exact "
+                         f"simulator copy, so its chunks never go stale", None)]
+    out = []
+    for c in sorted(longer, key=lambda c: st[c]["call_reduction"] or 0):
+        h = st[c]
+        if h["call_reduction"] is None:
+            continue
+        m = _matched_single(st, h["call_reduction"])
+        if m is None:
+            out.append(_finding("local prediction beats longer open-loop chunks", ch.label, PAPER_LONGER,
+                                f"{c}: no single-predictor point removes {_pct(h['call_reduction'])} of the calls", None))
+            continue
+        n, ulap_wins, long_wins = _paired(ch, m, c)
+        p = mcnemar_exact(ulap_wins, long_wins)
+        out.append(_finding("local prediction beats longer open-loop chunks", ch.label, PAPER_LONGER,
+                            f"{m} {_pct(st[m]['success_rate'])} at {_pct(st[m]['call_reduction'])} vs {c} "
+                            f"{_pct(h['success_rate'])} at {_pct(h['call_reduction'])} ({scenes}; exact McNemar "
+                            f"{ulap_wins}:{long_wins} of {n} pairs, p {p:.2g})",
+                            st[m]["success_rate"] > h["success_rate"] and p < ALPHA))
+    return out
 
 
 def _dominance_finding(ch: Chain, st: dict) -> dict | None:
@@ -266,8 +364,9 @@ def findings(chains: list[Chain], latency_rows: dict[str, list[dict]] | None = N
     out = []
     for ch in chains:
         st = condition_stats(ch.episodes)
-        out += [f for f in (_retention_finding(ch, st), _ensemble_finding(ch), _longer_finding(ch, st),
-                            _dominance_finding(ch, st), _latency_finding(ch, latency_rows.get(ch.name) or []))
+        out += [f for f in (_retention_finding(ch, st), _ensemble_finding(ch)) if f is not None]
+        out += _longer_findings(ch, st)
+        out += [f for f in (_dominance_finding(ch, st), _latency_finding(ch, latency_rows.get(ch.name) or []))
                 if f is not None]
     out += _real_robot_findings(chains)
     if not any(latency_rows.values()):
@@ -380,12 +479,20 @@ def opening_sections(chains: list[Chain], latency: dict[str, list[dict]], figure
     counts = {s: sum(f["status"] == s for f in found) for s in (REPRODUCED, NOT_REPRODUCED, NOT_TESTABLE)}
     text = [f"{len(chains)} benchmark chain(s). Selected point per family: the largest VLA-call reduction that "
             f"keeps >= 95 % of VLA-only success (paper §4.1 reports its points so); 'none >= 95 %' when no "
-            f"fraction does. Base policy: the scripted privileged-state teacher standing in for the VLA.",
+            f"fraction does. Base policy: the scripted privileged-state teacher or a learned visuomotor base "
+            f"(\"Base policies\" below) standing in for the VLA.",
             "Findings: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + "."]
     out = [{"title": "Main results across benchmarks", "text": text,
             "tables": [table("main", "Main table: benchmark x base policy (success, retention vs VLA-only, "
                              "call reduction; all tasks of the chain pooled)", rows, MAIN, keys)],
             "figures": figure or []},
+           {"title": "Base policies",
+            "text": "The VLA of each chain: a scripted privileged-state teacher (plans on an exact simulator copy; "
+                    "the reference), or a learned visuomotor base that sees only the two camera views, the "
+                    "proprioception and the task, behaviour-cloned on teacher demonstrations (ulap/learned). "
+                    "Training wall time is a volatile measurement (the base artifact's timing.json; README).",
+            "tables": [table("bases", "Base policy per chain: size beside ULAP's, training, VLA-only success per "
+                             "suite", base_rows(chains), BASES, keys)]},
            {"title": "The paper's findings beside ours",
             "tables": [table("findings", "Paper finding, its number, ours, and whether it reproduces here",
                              found, FINDINGS, keys)]}]

@@ -25,7 +25,7 @@ to the goal; the hold phases' step count from the trailing executed commands), `
 the state (a full MjData copy and the env's IK target), the controller runs H steps, `restore()`
 brings the env back. Nothing of the controller is kept between chunks, so the teacher's next chunk
 depends only on the state and the task, whoever executed the last one (the interleaving contract,
-ulap/policies/interleaving.py). Stepped one action at a time, the rebuilt controller does exactly
+ulap/control/interleaving.py). Stepped one action at a time, the rebuilt controller does exactly
 what the shipped controller does (tests/test_interleaving.py checks every step of disturbed
 episodes).
 
