@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
 
-.PHONY: all smoke ablations latency act mt50 run test bench status verify clean setup chromium $(STAGES)
+.PHONY: all smoke ablations latency act learned mt50 run test bench status verify clean setup chromium $(STAGES)
 
 all: $(STAMP)
 	$(ULAP) run --manifest default $(ARGS)
@@ -35,6 +35,11 @@ latency: $(STAMP)
 # The ACT baseline beside VLA-ULAP, SP-VLA and RT-Cache on the robosuite chain (manifests/act.toml).
 act: $(STAMP)
 	$(ULAP) run --manifest act $(ARGS)
+
+# VLA-ULAP on learned visuomotor base policies: default's robosuite and SO-101 learned chains plus MetaWorld
+# MT10's (manifests/learned.toml; README "Learned base policies").
+learned: $(STAMP)
+	$(ULAP) run --manifest learned $(ARGS)
 
 # MetaWorld MT50, four suites at 50 eval states per task (README: hours on 2 cores; made for Ray:
 # `make mt50 ARGS="--executor ray --ray-address auto"`).

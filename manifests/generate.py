@@ -30,7 +30,9 @@ PAPER_SCALE = {
     "initial_states": {"eval_count": 50},                                      # App. B: 50 per task
     "collect": {"attempts": 100},                                              # GR00T: 100-rollout budget
     "train": {"epochs": 120, "warmup_epochs": 8},                              # App. B recipe
-    "evaluate": {"risk_aware": True, "recordings_per_condition": 2},             # latency: manifests/latency.toml
+    "evaluate": {"risk_aware": True, "recordings_per_condition": 2,              # latency: manifests/latency.toml
+                 "fractions": [f"{i / 10:.1f}" for i in range(2, 11)],         # §4.1: 0.2-1.0 in 0.1 steps
+                 "longer_chunks": [24, 32]},
     "plan": {"robots": {"lift": 10, "stack": 10, "pick_place_can": 10}, "capacity": 20.0},
     # §4.2: LeRobot-size ACT (width 512) under the same fixed scheduler, 120 epochs
     "act": {"enabled": True, "size": "paper", "epochs": 120},

@@ -18,7 +18,8 @@ every variant as instances `stage:NAME` of the stages (pipeline/app.py `App.inst
 unique across groups.
 
 Merging (extends and overrides alike): tables merge key by key, arrays and scalars replace, and an
-empty table (`exec_horizon = {}`) clears the inherited one.
+empty table (`exec_horizon = {}`) clears the inherited one. `benchmarks.NAME = false` in a derived
+manifest drops the inherited instance NAME.
 """
 from __future__ import annotations
 
@@ -120,8 +121,11 @@ def _variant_tables(tables, path: Path, group: str = "variants", groups: tuple[s
         if not VARIANT_NAME.match(name):
             raise PipelineError(f"{path}: {group}.{name}: a variant name must match {VARIANT_NAME.pattern} "
                                 f"(it becomes part of instance names like 'stage:{name}')")
+        if table is False:     # `NAME = false` drops an inherited instance (a smaller derived manifest)
+            continue
         if not isinstance(table, dict):
-            raise PipelineError(f"{path}: {group}.{name}: expected a table of overrides, got {table!r}")
+            raise PipelineError(f"{path}: {group}.{name}: expected a table of overrides (or false to drop an "
+                                f"inherited one), got {table!r}")
         nested = nest_dotted(table)
         for reserved in tuple(groups) + ("extends",):
             if reserved in nested:

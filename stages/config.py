@@ -329,7 +329,7 @@ class Base(Section):
     size: Literal["base", "tiny"] = "base"             # ulap/learned/config.py ARCHITECTURES; tiny: tests and smoke
     chunk: int = Field(48, ge=1, le=128)                # actions per call (paper App. F: up to 48 executed)
     stride: int = Field(4, ge=1)                        # recorded frames / examples every `stride` control steps
-    epochs: int = Field(60, ge=1)
+    epochs: int = Field(30, ge=1)
     batch_size: int = Field(64, ge=1)
     lr: float = Field(1e-3, gt=0)
     weight_decay: float = Field(1e-4, ge=0)

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[1] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "86683fa02b2744a2e5371e585c69b97d447d4c987d6b20a997f58182963582b8")
+PINNED = (3, "06c68c15e1f995557d4dcc3893cd614b752a9c2aba6a6a9963ed89a0f9bcdbc0")
 
 
 def shaping_hash() -> str:

@@ -83,3 +83,13 @@ def test_an_empty_table_clears_the_inherited_one():
     assert out == {"benchmark": {"exec_horizon": {}, "tasks": ["reach"]}}
     assert deep_merge(base, {"benchmark": {"exec_horizon": {"stack": 4}}})["benchmark"]["exec_horizon"] == \
         {"lift_moving": 8, "stack": 4}
+
+
+def test_a_derived_manifest_drops_an_inherited_instance_with_false(demo):
+    demo.manifest(GROUPS)
+    demo.manifest('extends = "base"\nsuites.more = false\n\n[variants.cube]\nsquares = { power = 4 }\n', "small")
+    out = demo.cli("status", "--manifest", "small", script=APP).stdout
+    assert "total:cube" in out and ":more" not in out
+    demo.manifest('extends = "base"\nsuites.more = 3\n', "bad")
+    err = demo.cli("status", "--manifest", "bad", check=False, script=APP).stderr.strip()
+    assert len(err.splitlines()) == 1 and "suites.more: expected a table of overrides (or false" in err

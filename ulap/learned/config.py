@@ -30,7 +30,7 @@ class BaseError(ValueError):
 
 @dataclass(frozen=True)
 class BaseTrainSettings:
-    epochs: int = 60
+    epochs: int = 30
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-4
