@@ -101,8 +101,19 @@ def test_real_robot_rows_follow_the_papers_formula():
     assert set(rows) == {"vla_only", "single_rho0.75", "ensemble_rho0.75"}
     assert rows["ensemble_rho0.75"]["R"] == 1 - 4 / 16 and rows["single_rho0.75"]["vla_calls_per_success"] == 5
     assert rows["ensemble_rho0.75"]["placement"] == "OOD" and rows["ensemble_rho0.75"]["time_per_success_s"] == 1.5
+    # a teacher and a learned-base chain on the same placements: each printed row verifies against its own chain
+    learned = chain("so101_learned", dict(bench, eval_placement="id", base=LEARNED["base"]),
+                    dict(spec, vla_only=("vla_only", None, [(1, 16)] * 5 + [(0, 20)] * 5)))
+    teacher = chain("so101", dict(bench, eval_placement="id"), spec)
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as d:
+        render_report("t", opening_sections([teacher, learned], {}, None, ["k"]), Path(d))
+        md = (Path(d) / "report.md").read_text()
+    assert verify_overview(md, [teacher, learned]) == []
+    assert {r["base_policy"] for r in real_robot_rows([teacher, learned])} == {"scripted teacher", "learned mlp (5.9 M)"}
     st = {f["benchmark"]: f for f in findings([ch]) if f["finding"].startswith("real-robot")}
-    assert st["so101 (OOD)"]["status"] == REPRODUCED      # 9/10 vs 9/10 kept
+    assert st["so101 (OOD, scripted teacher)"]["status"] == REPRODUCED      # 9/10 vs 9/10 kept
 
 
 LEARNED = {"name": "robosuite", "suite": "", "eval_placement": "id", "policy": "learned", "suite_of": {"t": "static"},

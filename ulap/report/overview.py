@@ -131,7 +131,7 @@ def main_rows(chains: list[Chain]) -> list[dict]:
     return rows
 
 
-REAL_ROBOT = [("placement", "text"), ("condition", "text"), ("episodes", "int"), ("successes", "int"),
+REAL_ROBOT = [("placement", "text"), ("base_policy", "text"), ("condition", "text"), ("episodes", "int"), ("successes", "int"),
               ("success_rate", "percent:1"), ("vla_calls_per_success", "fixed:2"), ("R", "percent:1"),
               ("time_per_success_s", "fixed:3"), ("energy_per_success_j", "fixed:2")]
 
@@ -153,7 +153,8 @@ def real_robot_rows(chains: list[Chain]) -> list[dict]:
         for c in [c for c in picked if c]:
             s = st[c]
             cps = s["calls_per_success"]
-            rows.append({"placement": ch.bench.get("eval_placement", "id").upper(), "condition": c, "chain": ch.name,
+            rows.append({"placement": ch.bench.get("eval_placement", "id").upper(), "base_policy": base_policy_name(ch.bench),
+                         "condition": c, "chain": ch.name,
                          "episodes": s["n"], "successes": s["s"], "success_rate": s["success_rate"],
                          "vla_calls_per_success": cps,
                          "R": 1 - cps / base_cps if cps is not None and base_cps else None,
@@ -352,7 +353,7 @@ def _real_robot_findings(chains: list[Chain]) -> list[dict]:
         ref = next(x for x in robot if x["chain"] == r["chain"] and x["condition"] == "vla_only")
         kept = bool(ref["success_rate"]) and r["success_rate"] / ref["success_rate"] >= RETAIN - 1e-12
         out.append(_finding("real-robot protocol: rho 0.75 ensemble keeps success, R ~ 70 %",
-                            f"so101 ({r['placement']})", PAPER_REAL_ROBOT,
+                            f"so101 ({r['placement']}, {r['base_policy']})", PAPER_REAL_ROBOT,
                             f"{r['successes']}/{r['episodes']} vs VLA-only {ref['successes']}/{ref['episodes']}, "
                             f"R = {_pct(r['R'])}", kept))
     return out
@@ -406,14 +407,14 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
         for col, f in MAIN[2:]:
             check("main", cell["benchmark"], col, cell[col], want[col], f)
     for cell in _cells(tables.get("real_robot")):
-        ident = f"{cell['placement']}/{cell['condition']}"
-        ch = next((c for c in chains if c.bench["name"] == "so101"
+        ident = f"{cell['placement']}/{cell['base_policy']}/{cell['condition']}"
+        ch = next((c for c in chains if c.bench["name"] == "so101" and base_policy_name(c.bench) == cell["base_policy"]
                    and c.bench.get("eval_placement", "id").upper() == cell["placement"]), None)
         want = _real_robot_truth(ch.episodes if ch else [], cell["condition"])
         if want is None:
             problems.append(f"table real_robot: row {ident} has no episodes")
             continue
-        for col, f in REAL_ROBOT[2:7]:
+        for col, f in REAL_ROBOT[3:8]:
             check("real_robot", ident, col, cell[col], want[col], f)
     for cell in _cells(tables.get("longer_scenes")):
         ch = by_label.get(cell["benchmark"])
