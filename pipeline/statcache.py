@@ -1,13 +1,13 @@
-"""Content hashes cached by stat (DVC style): (path, size, mtime_ns, inode) -> sha256.
+"""Content hashes cached by stat (DVC style): (path, size, mtime_ns, inode, ctime_ns) -> sha256.
 
 One JSON file in the store (`<store>/.cache/stat.json`) with namespaces:
 
-* ``files``: absolute path -> [size, mtime_ns, inode, sha256 of the content]
-* ``code``:  absolute path -> [size, mtime_ns, inode, {ast, imports, dynamic}] (see codehash)
+* ``files``: absolute path -> [size, mtime_ns, inode, ctime_ns, sha256 of the content]
+* ``code``:  absolute path -> [size, mtime_ns, inode, ctime_ns, {ast, imports, dynamic}] (see codehash)
 * ``dists``: environment fingerprint -> {top-level module: [distributions]}, {distribution: version}
 
-An entry is trusted only while the file's size, mtime and inode are unchanged; anything else is
-re-hashed. A file modified within the last RACY_S seconds is hashed but not cached (as git does for
+An entry is trusted only while the file's size, mtime, inode and ctime are unchanged; anything else is
+re-hashed (a same-size edit whose mtime was set back still moves the ctime, which no user call can set). A file modified within the last RACY_S seconds is hashed but not cached (as git does for
 "racily clean" files): a second same-size write within one mtime tick would otherwise go unseen. Saving re-reads the file, merges this process's new entries over it and replaces it
 atomically (temp file + rename), so concurrent processes never see a torn file; an entry lost to a
 concurrent writer only costs a re-hash later. An unreadable cache file is treated as empty.
@@ -24,12 +24,12 @@ from typing import Any, Callable
 from pipeline.hashing import sha256_file
 
 NAMESPACES = ("files", "code", "dists")
-FORMAT = 1
+FORMAT = 2              # 2: ctime joined the signature
 RACY_S = 1.0
 
 
 def _sig(st: os.stat_result) -> list[int]:
-    return [st.st_size, st.st_mtime_ns, st.st_ino]
+    return [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
 
 
 class StatCache:
@@ -96,8 +96,9 @@ class StatCache:
     def lookup(self, ns: str, path: Path, st: os.stat_result) -> Any | None:
         name = str(path)
         entry = self._dirty[ns].get(name) or self.data[ns].get(name)
-        if isinstance(entry, list) and len(entry) == 4 and entry[:3] == _sig(st):
-            return entry[3]
+        sig = _sig(st)
+        if isinstance(entry, list) and len(entry) == len(sig) + 1 and entry[:len(sig)] == sig:
+            return entry[-1]
         return None
 
     def put(self, ns: str, path: Path, st: os.stat_result, value: Any, trusted: bool = False) -> None:
@@ -120,7 +121,7 @@ class StatCache:
 
     # ---- file content hashes ------------------------------------------------------------------
     def sha256(self, path: Path, st: os.stat_result | None = None) -> str:
-        """sha256 of a file's content; re-hashed only when its size, mtime or inode changed."""
+        """sha256 of a file's content; re-hashed only when its size, mtime, inode or ctime changed."""
         path = Path(os.path.abspath(path))
         st = st or os.stat(path)
         got = self.lookup("files", path, st)

@@ -22,7 +22,7 @@ from ulap.learned.train import CURVE_COLUMNS, FORMAT, META, load_base, save_base
 from ulap.training.checkpoint import selected_row
 from ulap.training.dataset import build_examples, compute_stats
 
-from stages.collect import episode_items, teacher_suites, write_episodes
+from stages.rollouts import episode_items, teacher_suites, write_episodes
 
 
 def run(ctx):

@@ -9,35 +9,9 @@ from pathlib import Path
 from ulap.io.tables import COLLECT_EPISODES, write_csv
 from ulap.jobs.collect import collect_episode, interleaving_job
 from ulap.jobs.lerobot_import import import_dataset
-from ulap.sim.benchmark import get_benchmark
 
 from stages.inputs import base_policy
-
-
-def episode_items(p: dict, *, policy: str, split: str, attempts: int) -> list[dict]:
-    """One rollout item per (task, attempt) on the train-side initial states of `split`."""
-    bench, init, col = p["benchmark"], p["initial_states"], p["collect"]
-    return [{"task": t, "split": split, "index": i, "base_seed": init["train_seed"],
-             "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
-             "exec_horizon": bench["exec_horizon"].get(t, bench["chunk_length"]),
-             "stride": bench["stride"], "policy": policy, "image_format": col["image_format"],
-             "benchmark": bench["name"], "placement": init["train_placement"],
-             "disturbances": dict(bench["disturbances"]) if bench["disturbances"] else None}
-            for t in bench["tasks"] for i in range(attempts)]
-
-
-def write_episodes(ctx, results, folder: str) -> tuple[list[dict], list[dict]]:
-    """Each result's MCAP as <folder>/<task>/<index>.mcap; (CSV rows with their file, initial-state records)."""
-    rows, records = [], []
-    for res in results:
-        row = dict(res["row"])
-        row["file"] = f"{folder}/{row['task']}/{row['index']:04d}.mcap"
-        path = ctx.out / row["file"]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(res["mcap"])
-        rows.append(row)
-        records.append(dict(res["record"], state=[float(x) for x in res["record"]["state"]]))
-    return rows, records
+from stages.rollouts import episode_items, teacher_suites, write_episodes
 
 
 def run(ctx):
@@ -95,17 +69,6 @@ def check_interleaving(ctx) -> None:
         ctx.require(f"teacher interleaving on {r['task']}", r["passed"],
                     f"{r['task']}: nudged teacher on the local decisions: {got}; a rho trails VLA-only by more "
                     f"than one episode (the teacher cannot take over after another policy acted)")
-
-
-def teacher_suites(bench: dict) -> dict[str, list[str]]:
-    """The suites whose teacher success collect checks: the chain's named suite (e.g. MetaWorld mt10)
-    as one, else each task's own suite (robosuite static / dynamic)."""
-    if bench["suite"]:
-        return {bench["suite"]: list(bench["tasks"])}
-    out: dict[str, list[str]] = {}
-    for t in bench["tasks"]:
-        out.setdefault(get_benchmark(bench["name"]).task(t).suite, []).append(t)
-    return out
 
 
 def run_import(ctx):

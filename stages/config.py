@@ -1,7 +1,7 @@
 """The manifest schema (one registry of typed, frozen settings; unknown keys rejected)."""
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -14,7 +14,8 @@ from ulap.sim.tasks import get_task
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # every number of a manifest is finite: nan and inf pass no range check (`lr = inf` would train nothing)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _known_task(name: str) -> str:
@@ -269,7 +270,7 @@ class Replay(Section):
 
 class Plan(Section):
     """An example fleet for the planner (beyond the paper; §1 only illustrates the question)."""
-    robots: dict[str, int] = Field(default_factory=dict)   # task -> robots; empty = skip planning
+    robots: dict[str, Annotated[int, Field(ge=0)]] = Field(default_factory=dict)   # task -> robots; empty = skip planning
     capacity: float = Field(10.0, gt=0)                    # server VLA calls per second
     decision_rate: float = Field(1.25, gt=0)               # decisions/s per robot: 20 Hz control / H = 16
     retention: float = Field(0.95, gt=0, le=1)

@@ -123,3 +123,11 @@ def test_killed_builder_leaves_no_lock(demo):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert demo.ran(demo.cli("run", "numbers")) == {"numbers"}  # the kernel released the flock
+
+
+def test_lock_wait_and_workers_must_be_finite_and_in_range(demo):
+    demo.manifest(BASE)
+    for flag, bad in (("--lock-wait", "nan"), ("--lock-wait", "inf"), ("--lock-wait", "-1"), ("--workers", "0")):
+        proc = demo.cli("run", flag, bad, check=False, timeout=30)
+        assert proc.returncode == 2 and f"{flag}: expected" in proc.stderr, (flag, bad, proc.stderr)
+    assert not (demo.root / "artifacts" / "numbers").exists()   # nothing ran

@@ -43,6 +43,15 @@ def test_shipped_manifests_validate(name, tmp_path):
     (("[evaluate]", "[evaluate]\nlatency = { delay_steps = -1 }"), ["evaluate.latency.delay_steps", "greater than or equal to 0"]),
     (("[evaluate]", "[evaluate]\nfamiles = [\"single\"]"), ["evaluate.familes", "did you mean 'evaluate.families'"]),
     (("[train]" if False else "[collect]", "[train]\nepochs = 2\nwarmup_epochs = 4\n[collect]"), ["train.warmup_epochs"]),
+    # every number finite, and counts in range, before the first stage (status already refuses)
+    (("[collect]", "[train]\nlr = inf\n[collect]"), ["train.lr", "finite number"]),
+    (("[collect]", "[plan]\ncapacity = inf\nrobots = { lift = 1 }\n[collect]"), ["plan.capacity", "finite number"]),
+    (("[collect]", "[audit]\ntolerance = nan\n[collect]"), ["audit.tolerance", "finite number"]),
+    (("[benchmark]", "[benchmark]\ndisturbances = { pushes = 1, push_distance = inf }"),
+     ["benchmark.disturbances.push_distance", "finite number"]),
+    (("[collect]", "[plan]\nrobots = { lift = -4 }\n[collect]"), ["plan.robots.lift", "greater than or equal to 0"]),
+    (("[collect]", "[base]\nlr = nan\n[collect]"), ["base.lr", "finite number"]),
+    (("attempts = 2", "attempts = 2\npolicy = \"learned\"\n[base]\nchunk = 8"), ["base.chunk", "expected base.chunk >= 16"]),
 ])
 def test_bad_manifest_one_line(edit, needles, tmp_path):
     text = GOOD.replace(*edit)

@@ -18,6 +18,7 @@ from ulap.jobs.cache import cached
 from ulap.jobs.encode import encoder_for
 from ulap.learned.policy import LearnedBasePolicy
 from ulap.learned.train import load_base
+from ulap.predictor.device import torch_threads
 from ulap.policies.base import Policy
 from ulap.policies.benchmark_teachers import make_teacher
 from ulap.control.interleaving import nudged_teacher_check, record_seeds
@@ -116,6 +117,13 @@ def benchmark_metadata(env) -> dict:
 
 
 def collect_episode(item: dict) -> dict:
+    """One rollout at one torch thread (a learned base's numbers do not depend on the worker), the
+    process's thread count restored after."""
+    with torch_threads(1):
+        return _collect_episode(item)
+
+
+def _collect_episode(item: dict) -> dict:
     """Roll out the base policy from one train initial state; returns the CSV row, MCAP bytes, record."""
     task, H = item["task"], int(item["chunk_length"])
     bench, placement = item.get("benchmark", ROBOSUITE), item.get("placement", DEFAULT_PLACEMENT)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import tempfile
 
 import numpy as np
-import torch
 
 from ulap.io.episodes import read_episode
 from ulap.io.observation import VIEWS
 from ulap.jobs.cache import cached
+from ulap.predictor.device import torch_threads
 from ulap.predictor.encoders import make_encoder
 from ulap.predictor.local_path import OnnxEncoder
 
@@ -19,7 +19,6 @@ BATCH = 8                      # fixed batch: features never depend on which wor
 def encoder_for(name: str, grid: int, backend: str, theia_path: str = ""):
     """The frame encoder of the encode stage (one thread, fixed batch), once per process."""
     def build():
-        torch.set_num_threads(1)
         kwargs = {"grid": grid, **({"source": theia_path} if name == "theia-tiny" and theia_path else {})}
         enc = make_encoder(name, **kwargs)
         if backend == "onnx":
@@ -30,6 +29,13 @@ def encoder_for(name: str, grid: int, backend: str, theia_path: str = ""):
 
 
 def encode_episode(item: dict) -> dict:
+    """One episode's features at one torch thread (the encoder's numbers do not depend on the worker), the
+    process's thread count restored after."""
+    with torch_threads(1):
+        return _encode_episode(item)
+
+
+def _encode_episode(item: dict) -> dict:
     """{frame_steps, features [F, V, C, g, g] float16, state [F, Dp], actions [T, Da]} of one MCAP file."""
     ep = read_episode(item["path"])
     enc = encoder_for(item["encoder"], item["grid"], item["backend"], item.get("theia_path", ""))

@@ -15,7 +15,6 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-import torch
 from safetensors.numpy import load_file
 
 from ulap.baselines.act.train import ACTPolicy, load_act
@@ -33,6 +32,7 @@ from ulap.io.episodes import episode_bytes
 from ulap.jobs.cache import cached
 from ulap.jobs.collect import INFRA_RETRIES, benchmark_metadata, build_policy, env_for, task_info
 from ulap.jobs.encode import encoder_for
+from ulap.predictor.device import torch_threads
 from ulap.predictor.encoders import make_encoder
 from ulap.predictor.local_path import LocalPredictor
 from ulap.remote.client import InfrastructureError
@@ -54,7 +54,6 @@ def local_predictor(train_dir: str, members: int, backend: str, threads: int, la
     ActionLayout) gives the bounds and gripper dims the chunks are combined with (App. B); None:
     robosuite's [-1, 1] with the last dim the gripper."""
     def build():
-        torch.set_num_threads(threads)
         info = json.loads((Path(train_dir) / "train.json").read_text())
         loaded = [load_member(Path(train_dir) / f"members/{k}") for k in range(members)]
         encoder = make_encoder(info["encoder"], grid=info["grid"], **info.get("encoder_kwargs", {}))
@@ -90,6 +89,12 @@ def _resources(item: dict):
 
 
 def evaluate_episode(item: dict) -> dict:
+    """One episode at evaluate.threads torch threads, the process's thread count restored after."""
+    with torch_threads(int(item["threads"])):
+        return _evaluate_episode(item)
+
+
+def _evaluate_episode(item: dict) -> dict:
     """One (condition, initial state) episode; returns the per-episode row (and MCAP bytes if recorded)."""
     cond, rec = Condition(**item["condition"]), item["init"]
     bench = item.get("benchmark", record_benchmark(rec))

@@ -2,7 +2,25 @@
 CPU), `cpu`, or `cuda[:N]` (an error where CUDA is unavailable)."""
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run the block with torch at `n` intra-op threads and restore the process's count after: CPU results
+    depend on the thread count, so a job fixes its own and leaves no process-global change behind (a job
+    run in the main process must not change what a later stage computes)."""
+    old = torch.get_num_threads()
+    if old != int(n):
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != old:
+            torch.set_num_threads(old)
+
 
 class DeviceError(ValueError):
     """An unknown or unavailable device (one line)."""
