@@ -22,6 +22,33 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def die_with_parent(parent: int) -> None:
+    """Worker initializer: the worker is killed when the process that started it dies, however it dies
+    (SIGKILL, OOM, a closed terminal), so no warm worker outlives its run holding its memory. Linux:
+    prctl(PR_SET_PDEATHSIG, SIGKILL); elsewhere, and for a parent already gone, a watchdog thread
+    polls the parent's pid."""
+    import signal
+    import threading
+    import time
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
 class Executor:
     def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None):
         if kind not in EXECUTORS:
@@ -57,7 +84,8 @@ class Executor:
             from concurrent.futures import ProcessPoolExecutor
 
             ctx = mp.get_context("spawn")  # fork is unsafe with GL contexts and torch thread pools
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
+                                             initializer=die_with_parent, initargs=(os.getpid(),))
         return self._pool
 
     def _map_processes(self, fn, items, progress) -> list:

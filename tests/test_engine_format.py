@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[1] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "18d32522f268e94338832350395b09445e0435e836ff8c0870674e4cf918c5ed")
+PINNED = (3, "741ba560852810353c9924f0d76e31af214cb2b9ffb85be39891ab534c158671")
 
 
 def shaping_hash() -> str:
