@@ -19,28 +19,6 @@ from pipeline.errors import PipelineError
 COMMANDS = ("run", "status", "verify", "show", "gc")
 
 
-def seconds(text: str) -> float:
-    """argparse type: a finite number of seconds >= 0 (nan or inf would wait forever or never)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number of seconds >= 0, got {text!r}")
-    return value
-
-
-def workers(text: str) -> int:
-    """argparse type: a worker count >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
 def build_parser(app: App) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=app.name, description="Content-hashed experiment pipeline.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -51,9 +29,9 @@ def build_parser(app: App) -> argparse.ArgumentParser:
     r.add_argument("--force", nargs="+", default=[], metavar="STAGE", help="rerun these even if cached")
     r.add_argument("--only", action="store_true", help="refuse to run upstream stages")
     r.add_argument("--executor", default="local", help="local | ray")
-    r.add_argument("--workers", type=workers, default=None, help="worker processes (default: number of cores)")
+    r.add_argument("--workers", type=int, default=None, help="worker processes (default: number of cores)")
     r.add_argument("--ray-address", default=None, help="existing Ray cluster (default: start a local one)")
-    r.add_argument("--lock-wait", type=seconds, default=0.0, help="seconds to wait for a busy stage lock")
+    r.add_argument("--lock-wait", type=float, default=0.0, help="seconds to wait for a busy stage lock")
     s = sub.add_parser("status", help="per stage instance: up-to-date / invalid (damaged file) / stale (why) / missing")
     s.add_argument("--manifest", "-m", default=app.default_manifest)
     sub.add_parser("verify", help="re-hash every artifact file; non-zero exit on any finding")
@@ -151,6 +129,8 @@ def _dispatch(app: App, args) -> int:
     if args.command == "run":
         executor = Executor(args.executor, args.workers, args.ray_address)
         try:
+            if not math.isfinite(args.lock_wait) or args.lock_wait < 0:   # nan or inf: wait forever or never
+                raise PipelineError(f"--lock-wait: expected a finite number of seconds >= 0, got {args.lock_wait}")
             engine = Engine(app, manifest, executor, lock_wait=args.lock_wait)
             t0 = time.time()
             done = engine.run(args.stages or None, force=tuple(args.force), only=args.only)
