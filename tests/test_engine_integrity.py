@@ -61,7 +61,7 @@ def test_stat_cache_records_published_hashes(demo):
         meta = demo.meta(stage)
         for rel, o in meta["outputs"].items():
             entry = cache["files"][str(demo.artifact_dir(stage) / rel)]
-            assert entry[0] == o["size"] and entry[3] == o["sha256"]
+            assert entry[0] == o["size"] and entry[-1] == o["sha256"]
 
 
 def test_volatile_file_is_not_an_input(demo):

@@ -347,8 +347,11 @@ def test_dataset_content_enters_collect_key(dataset, tmp_path):
     try:
         def key():
             app = build_app()
-            return Engine(app, app.load_manifest(str(man))).resolve("collect").key
+            engine = Engine(app, app.load_manifest(str(man)))
+            engine.run(["base"])    # collect keys on the (disabled, one-file) base artifact
+            return engine.resolve("collect").key
         k1 = key()
+        assert k1 is not None
         _edit_info(dataset, lambda i: i.update(robot_type="panda2"))
         assert key() != k1
     finally:

@@ -25,7 +25,10 @@ def encoder_for(name: str, grid: int, backend: str, theia_path: str = ""):
             return OnnxEncoder(enc, tempfile.mkdtemp(prefix="ulap-encoder-"), threads=1, batch=BATCH)
         enc.batch = BATCH
         return enc
-    return cached("frame_encoder", (name, grid, backend, theia_path), build)
+    def build_at_one_thread():   # the ONNX export folds constants with torch: fix the thread count
+        with torch_threads(1):
+            return build()
+    return cached("frame_encoder", (name, grid, backend, theia_path), build_at_one_thread)
 
 
 def encode_episode(item: dict) -> dict:

@@ -60,12 +60,21 @@ def local_predictor(train_dir: str, members: int, backend: str, threads: int, la
         onnx_dir = tempfile.mkdtemp(prefix="ulap-local-") if backend != "torch" else None  # per process
         return LocalPredictor(encoder, loaded, backend=backend, threads=threads, onnx_dir=onnx_dir,
                               **({"layout": layout} if layout is not None else {}))
-    return cached("local_predictor", (train_dir, members, backend, threads, layout), build)
+
+    def build_at_threads():   # the ONNX export folds constants with torch, whose results depend on the count
+        with torch_threads(threads):
+            return build()
+    return cached("local_predictor", (train_dir, members, backend, threads, layout), build_at_threads)
 
 
 def risk_model(train_dir: str) -> EmbeddingRisk:
     def build():
-        meta = json.loads((Path(train_dir) / "risk.json").read_text())
+        path = Path(train_dir) / "risk.json"
+        if not path.is_file():
+            raise ValueError(f"{path}: missing: the risk-aware scheduler (App. D) needs train's embedding-risk "
+                             f"bank, which train writes only with validation episodes (set evaluate.risk_aware "
+                             f"= false, or collect more successful rollouts)")
+        meta = json.loads(path.read_text())
         return EmbeddingRisk.from_arrays(load_file(str(Path(train_dir) / "risk.safetensors")), meta)
     return cached("risk_model", train_dir, build)
 

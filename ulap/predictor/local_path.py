@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ulap.predictor.device import DeviceError, resolve_device
+from ulap.predictor.device import DeviceError, resolve_device, torch_threads
 from ulap.predictor.encoders import FrozenEncoder, check_images, resize_batch
 from ulap.predictor.ensemble import MEMBER_PATHS, Ensemble, EnsembleError, MembersGraph, combine_chunks
 from ulap.predictor.stacked import StackedMembers
@@ -214,6 +214,12 @@ class LocalPredictor:
         return resize_batch(torch.from_numpy(arr)).numpy()
 
     def predict(self, images, state, history, task_index: int, language=None):
+        """(chunk [H, Da], member embeddings); torch work (resizing, the eager graph) runs at `threads` and
+        the process's thread count is restored after (CPU results depend on it)."""
+        with torch_threads(self.threads):
+            return self._predict(images, state, history, task_index, language)
+
+    def _predict(self, images, state, history, task_index: int, language=None):
         c = self.ensemble.config
         pixels = self._pixels(images)
         proprio = np.asarray(state, np.float32).reshape(1, -1)
@@ -233,8 +239,6 @@ class LocalPredictor:
                 feed["language"] = lang
             chunks, embs = self.session.run(None, feed)
         else:
-            if torch.get_num_threads() != self.threads:
-                torch.set_num_threads(self.threads)
             with torch.inference_mode():
                 args = [torch.from_numpy(x).to(self.device) for x in (pixels, proprio, hist, task)]
                 lang_t = None if lang is None else torch.from_numpy(lang).to(self.device)
