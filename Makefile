@@ -10,7 +10,7 @@ ARGS ?=
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-STAGES := collect audit encode train evaluate replay plan costs figures claims report variants
+STAGES := base collect audit encode train evaluate replay plan costs figures claims report variants
 
 .PHONY: all smoke ablations latency act learned mt50 run test bench status verify clean setup chromium $(STAGES)
 
