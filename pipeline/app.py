@@ -65,6 +65,8 @@ class App:
     manifest_exclude: tuple[str, ...] = ()  # fnmatch patterns of TOML stems in manifests_dir that are not manifests
     dynamic_imports: dict[str, tuple[str, ...]] = field(default_factory=dict)  # module -> modules it may load
     instance_groups: tuple[str, ...] = ("variants",)   # manifest tables [<group>.NAME] run as instances
+    worker_release: str = ""                # "module:function" a process calls when a new stage's items reach it
+                                            # (drops the per-process resources of the last one; executors.py)
 
     def __post_init__(self):
         self.root = Path(self.root)

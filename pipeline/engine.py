@@ -35,6 +35,7 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline import memory
 from pipeline.app import ENGINE_FORMAT, App, Instance
 from pipeline.environment import env_values, python_version
 from pipeline.errors import PipelineError, StaleInput
@@ -72,6 +73,8 @@ class Engine:
         self.manifest = manifest
         self.store = Store(app.store_dir, app.cache)
         self.executor = executor or Executor("local", 1)
+        if not self.executor.release:
+            self.executor.release = app.worker_release
         self.lock_wait = lock_wait
         self._resolved: dict[str, Resolved] = {}
         self._data_paths: dict[str, dict[str, str]] = {}
@@ -314,6 +317,7 @@ class Engine:
                           variant=inst.variant, variant_overrides=res.parts.get("variants", {}),
                           gathered=stage.deps_all_variants)
             t0 = time.time()
+            self.executor.begin(f"{name}@{res.key}")
             try:
                 stage.function()(ctx)
                 for rel in sorted(ctx.volatile):
@@ -331,6 +335,7 @@ class Engine:
                 "counts": ctx.counts, "checks": ctx.checks, "volatile": sorted(ctx.volatile),
                 # provenance for people; never part of a key
                 "wall_s": round(time.time() - t0, 3), "host": socket.gethostname(), "pid": os.getpid(),
+                "peak_rss_mb": self._peaks(),
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             }
             try:
@@ -341,6 +346,11 @@ class Engine:
             if moved is not None:
                 print(f"[{name}] the invalid artifact was moved to {self.store.rel(moved)}", file=sys.stderr, flush=True)
             return record, "ran", ""
+
+    def _peaks(self) -> dict:
+        """Peak resident memory (MB) while the stage ran: this process, and each worker that ran its items."""
+        workers = {pid: mb for pid, mb in self.executor.peaks_mb().items() if pid != os.getpid()}
+        return {"main": round(memory.peak_rss_mb(), 1), "workers": sorted(workers.values(), reverse=True)}
 
     def _input(self, name: str, dep: str) -> InputArtifact:
         """An upstream artifact, re-checked right before the stage reads it."""

@@ -5,13 +5,20 @@ identity), so the executor and worker count never change an artifact.
 
 Local worker processes are started on the first map call and kept until `close()`, so the
 per-process resources a worker builds (simulators, ONNX graphs, loaded predictors) serve every
-later map call of the run instead of being rebuilt per call.
+later map call of the same stage instead of being rebuilt per call. Each map runs in a *scope*
+(`begin(scope)`, the engine's stage instance and key): the first item of a new scope in a process
+calls the application's `release` hook (its caches let go of the previous stage's resources), hands
+freed memory back to the system and starts a new peak-memory window, so a worker holds one stage's
+resources at a time and reports its peak resident memory per stage (`peaks_mb()`).
 """
 from __future__ import annotations
 
 import os
 import sys
 
+import importlib
+
+from pipeline import memory
 from pipeline.errors import PipelineError
 from pipeline.progress import Progress
 
@@ -49,8 +56,42 @@ def die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
 
 
+_SCOPE: list = [None]   # the scope this process last ran an item in
+
+
+def enter_scope(scope, release: str) -> None:
+    """In the process about to run an item of `scope`: on a change of scope, release the previous one's
+    resources (`release`: "module:function", imported only then), give the memory back and start a new
+    peak window."""
+    if scope is None or _SCOPE[0] == scope:
+        return
+    if _SCOPE[0] is not None and release:
+        module, _, function = release.partition(":")
+        getattr(importlib.import_module(module), function)()
+    memory.give_back()
+    memory.reset_peak()
+    _SCOPE[0] = scope
+
+
+class Scoped:
+    """`fn(item)` run inside a scope; returns (result, pid, peak resident MB of the scope so far)."""
+
+    def __init__(self, fn, scope, release: str):
+        self.fn, self.scope, self.release = fn, scope, release
+
+    def __call__(self, item):
+        enter_scope(self.scope, self.release)
+        out = self.fn(item)
+        return out, os.getpid(), round(memory.peak_rss_mb(), 1)
+
+
+def _call(fn, item):   # Ray remote functions must be plain functions
+    return fn(item)
+
+
 class Executor:
-    def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None):
+    def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None,
+                 release: str = ""):
         if kind not in EXECUTORS:
             raise PipelineError(f"--executor: unknown executor '{kind}'; expected one of {', '.join(EXECUTORS)}")
         if workers is not None and workers < 1:
@@ -60,21 +101,40 @@ class Executor:
         self.ray_address = ray_address
         self._ray_started = False
         self._pool = None
+        self.release = release     # the application's "module:function" that drops a scope's resources
+        self._scope = None
+        self._peaks: dict[int, float] = {}
+
+    def begin(self, scope) -> None:
+        """Start a scope (one stage instance): later map items run in it; peaks are counted afresh."""
+        self._scope = scope
+        self._peaks = {}
+        enter_scope(scope, self.release)   # in-process items and the stage body share this process
+
+    def peaks_mb(self) -> dict[int, float]:
+        """{pid: peak resident MB} of every process that ran an item of the current scope."""
+        return dict(self._peaks)
+
+    def _record(self, wrapped):
+        out, pid, peak = wrapped
+        self._peaks[pid] = max(self._peaks.get(pid, 0.0), peak)
+        return out
 
     def map(self, fn, items: list, desc: str = "items") -> list:
         items = list(items)
         progress = Progress(desc, len(items))
         if not items:
             return []
+        call = Scoped(fn, self._scope, self.release)
         if self.kind == "ray":
-            return self._map_ray(fn, items, progress)
+            return self._map_ray(call, items, progress)
         if self.workers == 1 or len(items) == 1:
             out = []
             for item in items:
-                out.append(fn(item))
+                out.append(self._record(call(item)))
                 progress.update()
             return out
-        return self._map_processes(fn, items, progress)
+        return self._map_processes(call, items, progress)
 
     def _processes(self):
         """The warm pool of worker processes (started on first use)."""
@@ -99,7 +159,7 @@ class Executor:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     i = pending.pop(fut)
-                    results[i] = fut.result()
+                    results[i] = self._record(fut.result())
                     progress.update()
         except BaseException:
             for fut in pending:
@@ -127,15 +187,16 @@ class Executor:
                 ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
                          runtime_env={"env_vars": {"PYTHONPATH": path}})
             self._ray_started = True
-        remote = ray.remote(num_cpus=1)(fn)
-        refs = [remote.remote(item) for item in items]
+        remote = ray.remote(num_cpus=1)(_call)
+        fn_ref = ray.put(fn)
+        refs = [remote.remote(fn_ref, item) for item in items]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list = [None] * len(items)
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                results[index[ref]] = ray.get(ref)
+                results[index[ref]] = self._record(ray.get(ref))
                 progress.update()
         return results
 

@@ -146,7 +146,7 @@ def build_app() -> App:
                env_keys=ENV_KEYS, canonicalize=canonicalize, instance_groups=("benchmarks", "variants"),
                store_dir=os.environ.get("ULAP_ARTIFACTS") or None,    # tests point these at temp dirs
                reports_dir=os.environ.get("ULAP_REPORTS") or None,
-               file_checks={".mcap": _mcap_readable})
+               file_checks={".mcap": _mcap_readable}, worker_release="ulap.jobs.cache:release")
 
 
 def _mcap_readable(path: Path) -> None:

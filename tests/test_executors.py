@@ -36,3 +36,46 @@ def test_a_failure_closes_the_pool_and_the_next_map_works():
         assert ex.map(boom, [0, 1, 3]) == [0, 1, 3]
     finally:
         ex.close()
+
+
+_HELD: list = []   # a worker's "resources": released by `release_held` when a new scope's items arrive
+
+
+def hold(item):
+    _HELD.append(bytearray(item << 20))   # item MB, kept until released
+    return len(_HELD)
+
+
+def release_held():
+    _HELD.clear()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_new_scope_releases_what_the_last_one_held_and_peaks_are_per_scope(workers):
+    ex = Executor("local", workers, release=f"{__name__}:release_held")
+    try:
+        ex.begin("stage-a")
+        held_a = ex.map(hold, [64] * 4)
+        peaks_a = ex.peaks_mb()
+        again = ex.map(hold, [1, 1])           # same scope: what it built stays
+        ex.begin("stage-b")
+        held_b = ex.map(hold, [1] * 4)
+        peaks_b = ex.peaks_mb()
+    finally:
+        ex.close()
+    assert max(held_a) >= 2 and min(again) > 1           # held across map calls of one scope
+    assert min(held_b) == 1 and max(held_b) <= 4         # a new scope: each process starts from nothing
+    assert set(peaks_a) and all(mb >= 64 for mb in peaks_a.values())
+    # 256 MB held in scope a; scope b's peak window starts after the release
+    assert sum(peaks_b.values()) < sum(peaks_a.values()) - 100
+
+
+def test_without_a_scope_nothing_is_released():
+    ex = Executor("local", 1, release=f"{__name__}:release_held")
+    try:
+        first = ex.map(hold, [1, 1])
+        second = ex.map(hold, [1])
+    finally:
+        ex.close()
+        release_held()
+    assert second[0] == first[-1] + 1

@@ -1,0 +1,40 @@
+"""Worker caches are bounded per kind (least recently used goes first, and is closed) and `release`
+drops everything."""
+import pytest
+
+from ulap.jobs import cache
+
+
+class Resource:
+    def __init__(self, name):
+        self.name, self.closed = name, False
+
+    def close(self):
+        self.closed = True
+
+
+@pytest.fixture(autouse=True)
+def empty_cache():
+    cache.clear()
+    yield
+    cache.clear()
+
+
+def test_each_kind_keeps_at_most_its_limit_and_closes_the_least_recently_used(monkeypatch):
+    monkeypatch.setitem(cache.LIMITS, "thing", 2)
+    a = cache.cached("thing", "a", lambda: Resource("a"))
+    b = cache.cached("thing", "b", lambda: Resource("b"))
+    assert cache.cached("thing", "a", lambda: Resource("a2")) is a      # a is now the most recent
+    c = cache.cached("thing", "c", lambda: Resource("c"))
+    assert b.closed and not a.closed and not c.closed
+    assert cache.held() == [("thing", "a"), ("thing", "c")]
+    other = cache.cached("other", "a", lambda: Resource("x"))           # kinds are bounded separately
+    assert not a.closed and len(cache.held()) == 3 and other.name == "x"
+
+
+def test_release_closes_and_drops_everything():
+    items = [cache.cached(kind, 0, lambda k=kind: Resource(k)) for kind in ("env", "local_predictor")]
+    cache.release()
+    assert cache.held() == [] and all(r.closed for r in items)
+    rebuilt = cache.cached("env", 0, lambda: Resource("again"))
+    assert rebuilt.name == "again"
