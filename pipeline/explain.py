@@ -30,7 +30,8 @@ def status_rows(engine) -> list[tuple[str, str, list[str]]]:
         if res.key is None:
             rows.append((name, "stale" if latest_key else "missing", [res.blocked_why]))
         elif res.record is not None:
-            rows.append((name, "up-to-date", [res.key[:16]] + ([f"same key as '{stage}' (shared artifact)"] if shares else [])))
+            rows.append((name, "up-to-date", [res.key[:16]] + ([f"same key as '{stage}' (shared artifact)"] if shares else [])
+                         + _built(res.record.meta)))
         elif res.invalid:
             rows.append((name, "invalid", [store.rel_text(res.problem), "`run` rebuilds it (the damaged copy goes to .trash/)"]))
         elif latest_key is None:
@@ -52,6 +53,16 @@ def status_rows(engine) -> list[tuple[str, str, list[str]]]:
                 rows.append((name, "stale", explain(latest.meta, res.parts) or ["key changed"]))
     engine.app.cache.save()
     return rows
+
+
+def _built(meta: dict) -> list[str]:
+    """How the artifact was built: wall time and peak resident memory (provenance, never in a key)."""
+    peaks = meta.get("peak_rss_mb")
+    if not isinstance(peaks, dict) or "wall_s" not in meta:
+        return []
+    workers = peaks.get("workers") or []
+    per_worker = f", workers {'/'.join(f'{mb:.0f}' for mb in workers)} MB" if workers else ""
+    return [f"built in {meta['wall_s']:.0f} s, peak {peaks.get('main', 0):.0f} MB main{per_worker}"]
 
 
 def _old_parts(meta: dict) -> dict:

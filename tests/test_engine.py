@@ -15,6 +15,16 @@ def test_first_run_computes_all_second_nothing(demo):
     assert "up-to-date" in demo.cli("status").stdout
 
 
+def test_status_shows_how_each_artifact_was_built(demo):
+    demo.cli("run", "--workers", "2")
+    meta = demo.meta("squares")
+    peaks = meta["peak_rss_mb"]
+    assert peaks["main"] > 10 and all(mb > 10 for mb in peaks["workers"])
+    assert "peak_rss_mb" not in json.dumps(meta["parts"])   # provenance, never part of the key
+    line = next(l for l in demo.cli("status").stdout.splitlines() if l.startswith("squares"))
+    assert f"built in {meta['wall_s']:.0f} s, peak {peaks['main']:.0f} MB main" in line
+
+
 def test_parameter_change_reruns_stage_and_descendants(demo):
     demo.cli("run")
     demo.manifest(BASE.replace("power = 2", "power = 3"))
