@@ -31,7 +31,9 @@ def build_parser(app: App) -> argparse.ArgumentParser:
     r.add_argument("--executor", default="local", help="local | ray")
     r.add_argument("--workers", type=int, default=None, help="worker processes (default: number of cores)")
     r.add_argument("--ray-address", default=None, help="existing Ray cluster (default: start a local one)")
-    r.add_argument("--lock-wait", type=float, default=0.0, help="seconds to wait for a busy stage lock")
+    r.add_argument("--lock-wait", type=float, default=None, metavar="SECONDS",
+                   help="wait at most this long for a stage another live run is building (default: until it is done)")
+    r.add_argument("--no-wait", action="store_true", help="fail at once on a stage another live run is building")
     s = sub.add_parser("status", help="per stage instance: up-to-date / invalid (damaged file) / stale (why) / missing")
     s.add_argument("--manifest", "-m", default=app.default_manifest)
     sub.add_parser("verify", help="re-hash every artifact file; non-zero exit on any finding")
@@ -129,9 +131,14 @@ def _dispatch(app: App, args) -> int:
     if args.command == "run":
         executor = Executor(args.executor, args.workers, args.ray_address)
         try:
-            if not math.isfinite(args.lock_wait) or args.lock_wait < 0:   # nan or inf: wait forever or never
-                raise PipelineError(f"--lock-wait: expected a finite number of seconds >= 0, got {args.lock_wait}")
-            engine = Engine(app, manifest, executor, lock_wait=args.lock_wait)
+            wait = args.lock_wait
+            if wait is not None and (not math.isfinite(wait) or wait < 0):   # nan or inf: wait forever or never
+                raise PipelineError(f"--lock-wait: expected a finite number of seconds >= 0, got {wait}")
+            if args.no_wait:
+                if wait is not None:
+                    raise PipelineError("--no-wait and --lock-wait: expected one of them, got both")
+                wait = 0.0
+            engine = Engine(app, manifest, executor, lock_wait=wait)
             t0 = time.time()
             done = engine.run(args.stages or None, force=tuple(args.force), only=args.only)
         finally:

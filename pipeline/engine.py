@@ -68,7 +68,7 @@ class Resolved:
 
 
 class Engine:
-    def __init__(self, app: App, manifest: Manifest, executor: Executor | None = None, lock_wait: float = 0.0):
+    def __init__(self, app: App, manifest: Manifest, executor: Executor | None = None, lock_wait: float | None = None):
         self.app = app
         self.manifest = manifest
         self.store = Store(app.store_dir, app.cache)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 import socket
 import sys
@@ -19,6 +20,7 @@ from pathlib import Path
 from pipeline.errors import PipelineError
 
 POLL_S = 0.1
+NOTE_EVERY_S = 30.0   # a waiting run says it is still waiting this often
 
 
 def pid_alive(pid: int) -> bool:
@@ -39,9 +41,10 @@ def lock_path(lock_dir: Path, stage: str, key: str = "") -> Path:
 
 class StageLock:
     """One lock per (stage, key): two runs building the same artifact exclude each other; different
-    manifests building different artifacts of one stage do not."""
+    manifests building different artifacts of one stage do not. `wait_s`: how long to wait for a live
+    holder (None: until it finishes or dies, as DVC and Snakemake users expect; 0: fail at once)."""
 
-    def __init__(self, lock_dir: Path, stage: str, key: str = "", wait_s: float = 0.0, announce: bool = True):
+    def __init__(self, lock_dir: Path, stage: str, key: str = "", wait_s: float | None = None, announce: bool = True):
         self.path = lock_path(lock_dir, stage, key)
         self.stage = stage
         self.wait_s = wait_s
@@ -89,20 +92,24 @@ class StageLock:
             return True
 
     def acquire(self) -> None:
-        deadline = time.monotonic() + self.wait_s
-        told = False
+        start = time.monotonic()
+        deadline = math.inf if self.wait_s is None else start + self.wait_s
+        note_at = start
         while not self.try_acquire():
             self.waited = True
             owner = self.owner()
             who = f"PID {owner.get('pid', '?')} on {owner.get('host', '?')} since {owner.get('since', '?')}"
-            if time.monotonic() >= deadline:
-                raise PipelineError(
-                    f"{self.path}: stage '{self.stage}' is being run by {who}; wait for it "
-                    f"(or pass --lock-wait SECONDS)")
-            if self.announce and not told:
-                print(f"[{self.stage}] waiting for {who} (up to {self.wait_s:g} s)", file=sys.stderr, flush=True)
-                told = True
-            time.sleep(min(POLL_S, max(0.0, deadline - time.monotonic())))
+            now = time.monotonic()
+            if now >= deadline:
+                hint = ("drop --no-wait to wait for it" if self.wait_s == 0
+                        else f"gave up after {self.wait_s:g} s (--lock-wait); run again when it is done")
+                raise PipelineError(f"{self.path}: stage '{self.stage}' is being run by {who}; {hint}")
+            if self.announce and now >= note_at:
+                limit = "until it is done" if self.wait_s is None else f"up to {self.wait_s:g} s"
+                waited = f", {now - start:.0f} s so far" if now > start else ""
+                print(f"[{self.stage}] waiting for {who} ({limit}{waited})", file=sys.stderr, flush=True)
+                note_at = now + NOTE_EVERY_S
+            time.sleep(min(POLL_S, max(0.0, deadline - now)))
 
     def release(self) -> None:
         if self.fd is not None:

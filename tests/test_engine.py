@@ -116,7 +116,7 @@ def test_dead_pid_lock_is_reclaimed_live_one_refuses(demo):
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         held.write(json.dumps(dict(owner, pid=os.getpid())))
         held.flush()
-        proc = demo.cli("run", check=False)
+        proc = demo.cli("run", "--no-wait", check=False)
     assert proc.returncode == 2 and f"is being run by PID {os.getpid()}" in proc.stderr
     assert len(proc.stderr.strip().splitlines()[-1]) < 300
     assert not (demo.root / "artifacts" / "squares" / squares).exists()
@@ -125,7 +125,7 @@ def test_dead_pid_lock_is_reclaimed_live_one_refuses(demo):
 
 def test_concurrent_runs_do_not_corrupt(demo):
     demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.05"))
-    a, b = demo.popen("run", "--lock-wait", "60"), demo.popen("run", "--lock-wait", "60")
+    a, b = demo.popen("run"), demo.popen("run")
     out = [p.communicate(timeout=120) for p in (a, b)]
     assert a.returncode == 0 and b.returncode == 0, out
     assert demo.cli("verify").returncode == 0
@@ -136,11 +136,28 @@ def test_concurrent_run_without_wait_refuses_clearly(demo):
     demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.1"))
     a = demo.popen("run", "numbers")
     time.sleep(1.0)
-    b = demo.cli("run", "numbers", check=False)
+    b = demo.cli("run", "numbers", "--no-wait", check=False)
+    bounded = demo.cli("run", "numbers", "--lock-wait", "0.2", check=False)
     a.communicate(timeout=120)
     assert a.returncode == 0
-    assert b.returncode == 2 and "is being run by PID" in b.stderr
+    assert b.returncode == 2 and "is being run by PID" in b.stderr and "drop --no-wait" in b.stderr
+    assert bounded.returncode == 2 and "gave up after 0.2 s (--lock-wait)" in bounded.stderr
     assert demo.cli("verify").returncode == 0
+
+
+def test_a_second_run_waits_for_the_first_by_default(demo):
+    demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.1"))
+    a = demo.popen("run", "numbers")
+    locks = demo.root / "artifacts" / ".locks"
+    deadline = time.time() + 30
+    while time.time() < deadline and not any(locks.glob("numbers.*.lock")):
+        time.sleep(0.05)
+    b = demo.cli("run", "numbers", check=False, timeout=120)
+    a.communicate(timeout=120)
+    assert a.returncode == 0 and b.returncode == 0, b.stderr
+    assert f"waiting for PID {a.pid}" in b.stderr and "until it is done" in b.stderr
+    assert f"cached (built by PID {a.pid})" in b.stderr
+    assert len(list((demo.root / "artifacts" / "numbers").glob("*/manifest.json"))) == 1
 
 
 def test_only_refuses_to_run_upstream(demo):

@@ -76,7 +76,7 @@ def test_gc_empties_trash(demo):
 
 def test_waiting_process_reports_cached_built_by_other(demo):
     demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.05"))
-    a, b = demo.popen("run", "--lock-wait", "60"), demo.popen("run", "--lock-wait", "60")
+    a, b = demo.popen("run"), demo.popen("run")
     out = {p.pid: p.communicate(timeout=120) for p in (a, b)}
     assert a.returncode == 0 and b.returncode == 0, out
     ran = {pid: {l.split()[0].strip("[]") for l in err.splitlines() if " ran " in l} for pid, (_, err) in out.items()}
@@ -119,7 +119,7 @@ def test_killed_builder_leaves_no_lock(demo):
     deadline = time.time() + 30
     while time.time() < deadline and not any(locks.glob("numbers.*.lock")):
         time.sleep(0.05)
-    assert "is being run by PID" in demo.cli("run", "numbers", check=False).stderr
+    assert "is being run by PID" in demo.cli("run", "numbers", "--no-wait", check=False).stderr
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert demo.ran(demo.cli("run", "numbers")) == {"numbers"}  # the kernel released the flock
@@ -127,7 +127,8 @@ def test_killed_builder_leaves_no_lock(demo):
 
 def test_lock_wait_and_workers_must_be_finite_and_in_range(demo):
     demo.manifest(BASE)
-    for flag, bad in (("--lock-wait", "nan"), ("--lock-wait", "inf"), ("--lock-wait", "-1"), ("--workers", "0")):
-        proc = demo.cli("run", flag, bad, check=False, timeout=30)
-        assert proc.returncode == 2 and f"{flag}: expected" in proc.stderr, (flag, bad, proc.stderr)
+    for args in (("--lock-wait", "nan"), ("--lock-wait", "inf"), ("--lock-wait", "-1"), ("--workers", "0"),
+                 ("--no-wait", "--lock-wait", "5")):
+        proc = demo.cli("run", *args, check=False, timeout=30)
+        assert proc.returncode == 2 and f"{args[-2]}: expected" in proc.stderr, (args, proc.stderr)
     assert not (demo.root / "artifacts" / "numbers").exists()   # nothing ran
