@@ -82,6 +82,7 @@ class Scoped:
     def __call__(self, item):
         enter_scope(self.scope, self.release)
         out = self.fn(item)
+        memory.trim()   # an item's buffers (frames, encoded episodes) go back before the next one
         return out, os.getpid(), round(memory.peak_rss_mb(), 1)
 
 

@@ -49,10 +49,15 @@ def reset_peak() -> None:
         pass
 
 
-def give_back() -> None:
-    """Collect garbage and return the allocator's free pages to the system (glibc malloc_trim)."""
-    gc.collect()
+def trim() -> None:
+    """Return the allocator's free pages to the system (glibc malloc_trim; a no-op elsewhere)."""
     try:
         ctypes.CDLL(None).malloc_trim(0)
     except (OSError, AttributeError):
         pass
+
+
+def give_back() -> None:
+    """Collect garbage, then `trim()`."""
+    gc.collect()
+    trim()

@@ -196,9 +196,19 @@ class Context:
                                 f"deps_all_variants")
         return {k.partition(":")[2]: a for k, a in self.inputs.items() if k == dep or k.startswith(dep + ":")}
 
-    def map(self, fn, items: list, desc: str = "items") -> list:
-        """Fan out `fn` over plain-data items on the run's executor; results in item order."""
-        return self.mapper(fn, items, f"{self.stage}: {desc}")
+    def map(self, fn, items: list, desc: str = "items", group=None) -> list:
+        """Fan out `fn` over plain-data items on the run's executor; results in item order. `group(item)`:
+        items with equal groups are handed out one after another (stable), so a worker that holds one
+        group's resources at a time (e.g. one simulator per task) builds each once, not once per item."""
+        items = list(items)
+        if group is None:
+            return self.mapper(fn, items, f"{self.stage}: {desc}")
+        order = sorted(range(len(items)), key=lambda i: group(items[i]))
+        results = self.mapper(fn, [items[i] for i in order], f"{self.stage}: {desc}")
+        out: list = [None] * len(items)
+        for i, r in zip(order, results):
+            out[i] = r
+        return out
 
     def log(self, message: str) -> None:
         print(f"[{self.stage}] {message}", file=sys.stderr, flush=True)

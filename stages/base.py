@@ -22,7 +22,7 @@ from ulap.learned.train import CURVE_COLUMNS, FORMAT, META, load_base, save_base
 from ulap.training.checkpoint import selected_row
 from ulap.training.dataset import build_examples, compute_stats
 
-from stages.rollouts import episode_items, teacher_suites, write_episodes
+from stages.rollouts import by_task, episode_items, teacher_suites, write_episodes
 
 
 def run(ctx):
@@ -36,7 +36,7 @@ def run(ctx):
     tasks = list(bench["tasks"])
     items = [dict(i, stride=base["stride"]) for i in
              episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
-    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations"), "demos")
+    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations", group=by_task), "demos")
     COLLECT_EPISODES.write(ctx.out / "demos.csv", rows)
     (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
     ctx.check("demonstrations", len(tasks) * base["demos"], len(rows))

@@ -11,7 +11,7 @@ from ulap.jobs.collect import collect_episode, interleaving_job
 from ulap.jobs.lerobot_import import import_dataset
 
 from stages.inputs import base_policy
-from stages.rollouts import episode_items, teacher_suites, write_episodes
+from stages.rollouts import by_task, episode_items, teacher_suites, write_episodes
 
 
 def run(ctx):
@@ -19,7 +19,7 @@ def run(ctx):
     if col["source"] != "simulator":   # collect.source = "lerobot:PATH": a recorded dataset, no rollouts
         return run_import(ctx)
     items = episode_items(ctx.params, policy=base_policy(ctx), split=init["train_set"], attempts=col["attempts"])
-    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="episodes"), "episodes")
+    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="episodes", group=by_task), "episodes")
     COLLECT_EPISODES.write(ctx.out / "episodes.csv", rows)
     (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
 
@@ -58,7 +58,7 @@ def check_interleaving(ctx) -> None:
               "base_seed": init["train_seed"], "placement": init["train_placement"],
               "chunk_length": bench["chunk_length"], "exec_horizon": bench["exec_horizon"].get(t, bench["chunk_length"]),
               "disturbances": dict(bench["disturbances"]) if bench["disturbances"] else None} for t in bench["tasks"]]
-    results = ctx.map(interleaving_job, items, desc="interleaving check")
+    results = ctx.map(interleaving_job, items, desc="interleaving check", group=by_task)
     conditions = list(results[0]["successes"]) if results else []
     write_csv(ctx.out / "interleaving.csv", ["task", "episodes", *conditions, "passed"],
               [{"task": r["task"], "episodes": r["episodes"], **r["successes"], "passed": int(r["passed"])}

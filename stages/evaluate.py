@@ -34,6 +34,7 @@ from ulap.predictor.model import ULAPConfig, config_parameters
 from ulap.sim.benchmark import get_benchmark
 
 from stages.inputs import base_policy
+from stages.rollouts import by_task
 
 
 def rt_cache_memory(ctx, info: dict, tasks: list[str]) -> str:
@@ -120,7 +121,7 @@ def run(ctx):
                                                  benchmark=p["benchmark"]["name"],
                                                  disturbances=disturbances(p),
                                                  act_dir=lambda: act_checkpoint(ctx, info))
-    results = ctx.map(evaluate_episode, items, desc="episodes")
+    results = ctx.map(evaluate_episode, items, desc="episodes", group=by_task)
     rows = [r["row"] for r in results]
     for r in results:
         if "mcap" in r:

@@ -40,3 +40,9 @@ def teacher_suites(bench: dict) -> dict[str, list[str]]:
     for t in bench["tasks"]:
         out.setdefault(get_benchmark(bench["name"]).task(t).suite, []).append(t)
     return out
+
+
+def by_task(item: dict) -> str:
+    """Context.map's group for per-episode items: one task's items run one after another, so a worker
+    holds one simulator at a time (ulap/jobs/cache.py LIMITS)."""
+    return item["task"] if "task" in item else item["init"]["task"]

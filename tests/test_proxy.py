@@ -254,19 +254,44 @@ def test_upstream_dropping_mid_episode_is_a_clean_error(train_dir):
         upstream.stop()
 
 
-def test_raw_close_code_when_upstream_unreachable_at_connect(train_dir):
+def test_upstream_unreachable_at_connect_answers_openpi_in_a_frame_it_decodes(train_dir):
     upstream = PolicyServer(lambda: make_dummy(H)).start()
     proxy = proxy_for(upstream.url, train_dir).start()
     try:
         upstream.stop()
-        with connect(proxy.url, proxy=None, open_timeout=5) as ws:
-            text = ws.recv(timeout=10)
-            assert isinstance(text, str) and "unreachable" in one_line(text)
+        with connect(proxy.url, proxy=None, open_timeout=5) as ws:   # the raw frames: binary, then 1013
+            first = ws.recv(timeout=10)
+            assert isinstance(first, bytes) and "unreachable" in one_line(wire.decode(first)["error"])
             with pytest.raises(websockets.ConnectionClosed) as closed:
                 ws.recv(timeout=5)
             assert closed.value.rcvd.code == 1013
+        client = WebsocketClientPolicy(host="127.0.0.1", port=proxy.port)   # openpi's own client connects ...
+        meta = client.get_server_metadata()
+        assert meta["error_code"] == 1013 and "unreachable" in one_line(meta["error"])
+        with pytest.raises(websockets.ConnectionClosed) as closed:          # ... and its first call says why
+            client.infer(wire.to_wire(make_obs(0)))
+        assert closed.value.rcvd.code == 1013 and "unreachable" in closed.value.rcvd.reason
+        with pytest.raises(InfrastructureError, match="unreachable") as info:   # ours: an infrastructure failure
+            RemotePolicy(proxy.url, expected_chunk_length=H, retries=1, retry_backoff_s=0.05)
+        one_line(info.value)
     finally:
         proxy.stop()
+
+
+def test_frozen_upstream_is_an_openpi_error_then_bad_gateway(train_dir):
+    upstream = PolicyServer(lambda: make_dummy(H)).start()
+    proxy = proxy_for(upstream.url, train_dir, rho="1/2", upstream_timeout=1.0).start()
+    try:
+        client = WebsocketClientPolicy(host="127.0.0.1", port=proxy.port)
+        with pytest.raises(RuntimeError, match="Error in inference server") as info:
+            client.infer(wire.to_wire({**make_obs(0), "delay_s": 5.0}))   # V: the upstream answers too late
+        assert "UpstreamUnavailable" in one_line(str(info.value).split("\n", 1)[1])
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            client._ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1014
+    finally:
+        proxy.stop()
+        upstream.stop()
 
 
 # ---- CLI ------------------------------------------------------------------------------------------

@@ -11,10 +11,11 @@ from __future__ import annotations
 from collections import OrderedDict
 from typing import Any, Callable, Hashable
 
-# At most this many of a kind per process. An evaluate item needs one env, at most two predictors
-# (the condition's own and the single predictor's frame encoder), one of the rest; envs are kept per
-# task because a grid's items cycle through the tasks (MT10: ten).
-LIMITS = {"env": 10, "local_predictor": 2, "frame_encoder": 2, "learned_base": 1, "risk_model": 1,
+# At most this many of a kind per process. A simulator with its render context holds 250-450 MB
+# (robosuite, measured), so a worker keeps one: stages hand out a task's items one after another
+# (Context.map's `group`). An evaluate item needs at most two predictors (single and ensemble
+# alternate) and two frame encoders (a learned base's and RT-Cache's / ACT's).
+LIMITS = {"env": 1, "local_predictor": 2, "frame_encoder": 2, "learned_base": 1, "risk_model": 1,
           "act_policy": 1, "rt_cache_memory": 1, "policy_server": 2}
 DEFAULT_LIMIT = 2
 

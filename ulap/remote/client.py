@@ -173,16 +173,20 @@ class RemotePolicy:
         except websockets.ConnectionClosed as exc:
             raise _ConnectFailed(f"{self.url}: closed before sending metadata "
                                       f"({one_line(exc)})") from None
-        if isinstance(first, str):
+        if not isinstance(first, str):
+            try:
+                meta = wire.decode(first)
+            except wire.WireError as exc:
+                ws.close()
+                raise InfrastructureError(f"{self.url}: malformed metadata frame ({exc})") from None
+            error = meta.get("error") if isinstance(meta, dict) and "name" not in meta else None
+        else:   # servers that answer a refused connection with a text frame
+            meta, error = None, first
+        if error is not None:
             code = _close_code(ws)
             if code == 1013:
-                raise _ConnectFailed(f"{self.url}: {first.strip()[:400]}")
-            raise RemoteError(f"{self.url}: {first.strip()[:400]}")
-        try:
-            meta = wire.decode(first)
-        except wire.WireError as exc:
-            ws.close()
-            raise InfrastructureError(f"{self.url}: malformed metadata frame ({exc})") from None
+                raise _ConnectFailed(f"{self.url}: {str(error).strip()[:400]}")
+            raise RemoteError(f"{self.url}: {str(error).strip()[:400]}")
         try:
             self._adopt_metadata(meta)
         except RemoteMismatchError:

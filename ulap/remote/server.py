@@ -209,14 +209,14 @@ class PolicyServer:
         try:
             if self.counts["active"] > self.max_connections:
                 self.counts["refused"] += 1
-                await _fail(ws, f"server busy: {self.max_connections} connections open", 1013)
+                await _fail_at_connect(ws, f"server busy: {self.max_connections} connections open", 1013)
                 return
             try:
                 policy = await self._call(self._take_policy)
             except Exception as exc:
                 log.error("policy factory failed: %s", one_line(exc))
                 self.counts["policy_errors"] += 1
-                await _fail(ws, f"policy factory failed: {one_line(exc)}", _close_code(exc))
+                await _fail_at_connect(ws, f"policy factory failed: {one_line(exc)}", _close_code(exc))
                 return
             conn = _Conn(policy, policy.metadata)
             await ws.send(wire.encode(self.metadata_for(conn.meta)))
@@ -303,6 +303,17 @@ async def _fail(ws, message: str, code: int) -> None:
     """Send the one-line error as a text frame, then close with `code`."""
     try:
         await ws.send(message)
+        await ws.close(code=code, reason=message.encode()[:120].decode("utf-8", "ignore"))
+    except websockets.ConnectionClosed:
+        pass
+
+
+async def _fail_at_connect(ws, message: str, code: int) -> None:
+    """Before the metadata frame a client expects binary msgpack (openpi's client unpacks the first frame
+    as its metadata): send the error as a metadata-shaped binary frame {"error", "error_code"}, then close
+    with `code`; the client's next call then fails on the close code and its reason."""
+    try:
+        await ws.send(wire.encode({"error": message, "error_code": code}))
         await ws.close(code=code, reason=message.encode()[:120].decode("utf-8", "ignore"))
     except websockets.ConnectionClosed:
         pass
