@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pipeline.errors import CheckFailed, PipelineError
+from pipeline.hashing import canonical_json, sha256_text
 from pipeline.params import normalize_keys
 
 
@@ -131,6 +132,13 @@ class InputArtifact:
     files: dict[str, str]          # relative path -> sha256 (volatile files excluded)
     counts: dict[str, Any]
     volatile: frozenset = frozenset()
+
+    @property
+    def content_id(self) -> str:
+        """16 hex digits naming the artifact's non-volatile content, which is what a downstream key
+        depends on. What an output cites of an input: its `key` can change while the content (and
+        so the citing artifact's own key) stays the same."""
+        return sha256_text(canonical_json(self.files))[:16]
 
     def file(self, rel: str) -> Path:
         if rel in self.volatile:

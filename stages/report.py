@@ -37,7 +37,7 @@ class _Inputs:
         return rel in self._art(stage).files
 
     def key(self, stage: str) -> str:
-        return self._art(stage).key[:16]
+        return self._art(stage).content_id
 
 
 def run(ctx):
@@ -52,7 +52,7 @@ def run(ctx):
     labels = [c.label for c in chains]
     ctx.require("one label per chain", len(set(labels)) == len(labels), f"duplicate chain labels {labels}")
     latency = {c.name: LATENCY.read(ctx.instances("evaluate")[c.name].file("latency.csv")) for c in chains}
-    keys = [ctx.instances("evaluate")[c.name].key[:16] for c in chains]
+    keys = [ctx.instances("evaluate")[c.name].content_id for c in chains]
     summaries = {c.label: SUMMARY.read(ctx.instances("evaluate")[c.name].file("summary.csv")) for c in chains}
     paths = build_benchmarks_frontier(summaries, ctx.out / "figures")
     figure = [{"caption": "Success rate vs VLA-call reduction per benchmark chain (all tasks pooled); star and "

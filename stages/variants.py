@@ -33,7 +33,7 @@ def run(ctx):
     VARIANTS.write(ctx.out / "variants.csv", frontier)
     FINDINGS.write(ctx.out / "variants_findings.csv", findings)
     CLIFF.write(ctx.out / "variants_cliff.csv", cliff)
-    keys = {v: a.key[:16] for v, a in instances.items()}
+    keys = {v: a.content_id for v, a in instances.items()}
     overrides = {v: ctx.variant_overrides.get(v, {}) for v in instances if v}
     figures = topic_figures(frontier, episodes[""], overrides, keys, ctx.out / "figures")
     ctx.count("figures", len(figures))

@@ -179,3 +179,24 @@ def test_headless_chromium_shows_tables_and_figure(tmp_path):
     assert "Table 1. Per condition &lt;synthetic&gt; | ALL" in dom
     assert "Table 2. Cost per successful episode" in dom
     assert "<td class=\"num\">+2.75 pp</td>" in dom
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian 'chromium' is not on PATH (CI installs it)")
+@pytest.mark.parametrize("width", [1280, 2200])
+def test_a_wide_table_scrolls_inside_the_page_in_chromium(tmp_path, width):
+    columns = [f"column {i} with a long header" for i in range(30)]
+    sections = [{"title": "Wide", "tables": [{"caption": "Thirty columns", "columns": columns,
+                                             "rows": [[f"value {i}" for i in range(30)]], "source_keys": []}]}]
+    out = tmp_path / "report"
+    render_report("Wide report", sections, out)
+    page = out / "probe.html"   # the report plus a probe that writes the layout into the DOM
+    probe = ("<script>document.body.setAttribute('data-page', document.documentElement.scrollWidth);"
+             "var w = document.querySelector('.wide'); document.body.setAttribute('data-box', w.clientWidth);"
+             "document.body.setAttribute('data-table', w.scrollWidth);</script></body>")
+    page.write_text((out / "index.html").read_text().replace("</body>", probe))
+    dom = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={width},900",
+                          "--dump-dom", page.resolve().as_uri()], check=True, capture_output=True, text=True,
+                         timeout=120).stdout
+    got = {k: int(v) for k, v in re.findall(r'data-(page|box|table)="(\d+)"', dom)}
+    assert got["table"] > got["box"]          # the table is wider than its box ...
+    assert got["page"] <= width               # ... and scrolls inside it: the page itself does not overflow

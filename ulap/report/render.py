@@ -28,7 +28,8 @@ table{border-collapse:collapse;margin:1em 0 .3em;font-size:.92em}caption{text-al
 padding-bottom:.4em}th,td{border:1px solid #ccc;padding:.25em .6em}th{background:#f3f3f3}td.num{text-align:right;
 font-variant-numeric:tabular-nums}.source{color:#666;font-size:.82em;margin:.2em 0 1.4em}
 figure{margin:1.2em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
-figcaption{font-size:.92em;margin-top:.3em}nav li{margin:.1em 0}code{font-size:.95em}"""
+figcaption{font-size:.92em;margin-top:.3em}nav li{margin:.1em 0}code{font-size:.95em}
+.wide{overflow-x:auto;max-width:100%}"""
 
 
 def _fmt_parts(fmt: str) -> tuple[str, int]:
@@ -255,14 +256,14 @@ def _html(title: str, prepared: list[dict]) -> str:
         out.append(f'<section id="s{i + 1}">\n<h2>{e(sec["title"])}</h2>')
         out += [f"<p>{e(p)}</p>" for p in sec["text"]]
         for t in sec["tables"]:
-            out.append(f'<table id="{t["id"]}">\n<caption>Table {t["no"]}. {e(t["caption"])}'
+            out.append(f'<div class="wide"><table id="{t["id"]}">\n<caption>Table {t["no"]}. {e(t["caption"])}'
                        "</caption>\n<thead><tr>"
                        + "".join(f"<th>{e(c)}</th>" for c in t["columns"]) + "</tr></thead>\n<tbody>")
             for row in t["rows"]:
                 out.append("<tr>" + "".join(
                     f'<td class="num">{e(v)}</td>' if num else f"<td>{e(v)}</td>"
                     for v, num in zip(row, t["numeric"])) + "</tr>")
-            out.append("</tbody>\n</table>\n" + _html_keys(t["keys"]).rstrip("\n"))
+            out.append("</tbody>\n</table></div>\n" + _html_keys(t["keys"]).rstrip("\n"))
         for f in sec["figures"]:
             mime = "image/png" if f["png"] else "image/svg+xml"
             b64 = base64.b64encode(f["data"]).decode("ascii")

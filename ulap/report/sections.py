@@ -34,7 +34,7 @@ UPSTREAM = ("collect", "audit", "train", "act", "evaluate", "replay", "plan", "c
 class ReportInputs(Protocol):
     def file(self, stage: str, rel: str) -> Path: ...
     def has(self, stage: str, rel: str) -> bool: ...
-    def key(self, stage: str) -> str: ...          # the artifact key, as printed (16 hex digits)
+    def key(self, stage: str) -> str: ...          # the artifact's content id, as printed (16 hex digits; InputArtifact.content_id)
 
 
 FRONTIER = [("condition", "text"), ("task", "text"), ("episodes", "int"), ("successes", "int"),
