@@ -10,7 +10,9 @@ import math
 from pathlib import Path
 
 VL_VERSION = "5.21"          # pinned so that a vl-convert upgrade cannot silently change output
-FONT = "Liberation Sans"     # bundled inside vl-convert, so PNGs render the same on any machine
+FONT = "Liberation Sans"     # bundled inside vl-convert; a system face of that family can replace it in
+                             # PNGs (SVGs name the family only), so the system font folders enter the keys
+                             # of the stages that render (stages/app.py system_fonts)
 PNG_SCALE = 2.0
 
 # Paper Fig. "ulap-fixed-suites": orange circles = single predictor, raspberry squares = ensemble.
