@@ -7,7 +7,9 @@
    process, serving the dummy policy (ulap/remote/dummy.py, ~0.5 ms: it hashes both images).
 3. `ulap proxy` (own process) in front of the openpi server: V-decision latency through the proxy
    vs calling the server directly, for the VLA-only proxy and for VLA-ULAP at rho 1/2 with an
-   untrained 2-member ULAP (timing does not depend on the weights); L decisions reported too.
+   untrained 2-member ULAP (timing does not depend on the weights); L decisions reported too, for
+   our RemotePolicy and for openpi's own WebsocketClientPolicy, beside the local path alone
+   (LocalPredictor.predict in this process, same backend and threads) measured in the same run.
 
     .venv/bin/python bench/bench_proxy.py [--n 200] [--backend onnx|torch] [--out results.json]
 """
@@ -45,7 +47,8 @@ def observation(seed: int = 0) -> dict:
 def pcts(ms) -> dict:
     a = np.asarray(ms, dtype=np.float64)
     return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 3),
-            "p90_ms": round(float(np.percentile(a, 90)), 3), "mean_ms": round(float(a.mean()), 3)}
+            "p90_ms": round(float(np.percentile(a, 90)), 3), "p99_ms": round(float(np.percentile(a, 99)), 3),
+            "mean_ms": round(float(a.mean()), 3)}
 
 
 # ---- 1. serialization -----------------------------------------------------------------------------
@@ -194,6 +197,45 @@ def through_proxy(url: str, obs: dict, n: int) -> dict:
     return out
 
 
+def openpi_through_proxy(url: str, obs: dict, n: int) -> dict:
+    """The same through openpi's unchanged WebsocketClientPolicy (a new connection: a new episode)."""
+    import urllib.request
+
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    host, port = url.removeprefix("ws://").rsplit(":", 1)
+    client = WebsocketClientPolicy(host=host, port=int(port))
+    frame = wire.to_wire(obs)
+    ms = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        client.infer(frame)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    with urllib.request.urlopen(url.replace("ws://", "http://") + "/stats", timeout=10) as resp:
+        stats = json.loads(resp.read())
+    conn = [c for c in stats["connections"] if c["open"] and len(c["schedule"]) == n][0]
+    client._ws.close()
+    return {src + "_client_ms": pcts([m for m, s in zip(ms, conn["schedule"]) if s == src])
+            for src in ("V", "L") if src in conn["schedule"]}
+
+
+def local_path(train_dir: str, backend: str, obs: dict, n: int) -> dict:
+    """LocalPredictor.predict alone, as the proxy builds it (2 members, 1 thread)."""
+    from ulap.jobs.evaluate import local_predictor
+
+    local = local_predictor(train_dir, 2, backend, 1)
+    history = np.zeros((H, 7), np.float32)
+    views = [obs["agentview_image"], obs["eye_in_hand_image"]]
+    for _ in range(10):
+        local.predict(views, obs["state"], history, 0)
+    ms = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        local.predict(views, obs["state"], history, 0)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return pcts(ms)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
@@ -233,11 +275,17 @@ def main(argv=None) -> int:
                                      "--port", "0", *extra], r"via (ws://\S+)", 1, "stderr")
                 proxies.append(proc)
                 result["proxy"][name] = through_proxy(found[0], obs, args.n)
+                result["proxy"][name]["openpi_client"] = openpi_through_proxy(found[0], obs, args.n)
                 stop(proc)
+            result["proxy"]["local_path_ms"] = local_path(train_dir, args.backend, obs, args.n)
             direct = result["proxy"]["direct_openpi_ms"]["p50_ms"]
             for name in runs:
                 v = result["proxy"][name]["V_client_ms"]["p50_ms"]
                 result["proxy"][name]["V_added_p50_ms"] = round(v - direct, 3)
+            local = result["proxy"]["local_path_ms"]["p50_ms"]
+            ulap = result["proxy"]["vla_ulap_proxy_rho0.5"]
+            ulap["L_added_p50_ms"] = {"ours": round(ulap["L_client_ms"]["p50_ms"] - local, 3),
+                                      "openpi": round(ulap["openpi_client"]["L_client_ms"]["p50_ms"] - local, 3)}
     finally:
         for p in proxies:
             if p.poll() is None:

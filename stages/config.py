@@ -280,7 +280,7 @@ class Plan(Section):
 class Costs(Section):
     table: DataPath = "ulap/analysis/device_costs.toml"   # device cost profiles (relative to the project)
     profiles: list[str] = Field(default_factory=lambda: ["paper_groot_a6000_jetson", "this_machine"])
-    # prior-method comparison (paper Fig. jepa-spvla): local path -> profile pricing it (one shared VLA)
+    # prior-method comparison (paper the prior-methods comparison figure): local path -> profile pricing it (one shared VLA)
     comparison_profiles: dict[Literal["ulap", "act", "sp_vla", "rt_cache"], str] = Field(
         default_factory=lambda: {"ulap": "paper_jepa_a6000_ulap", "act": "paper_jepa_a6000_act",
                                  "sp_vla": "paper_jepa_a6000_spvla"})

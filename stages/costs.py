@@ -1,10 +1,11 @@
 """`costs` stage: time and energy per successful episode, T = N_V t_V + N_L t_L, E = N_V e_V + N_L e_L,
 for the paper's device profiles and this machine's measured ones (paper App. B, real-robot cost model).
-Each row's local path is priced with the device of its member count (single vs ensemble, Table
-tab:jetson-single-ensemble; this machine: the 1-member and K-member measurements), and N_L includes the
+Each row's local path is priced with the device of its member count (single vs ensemble: the paper's
+Jetson Orin Nano costs table in App. "Real robot x GR00T N1.7"; this machine: the 1-member and K-member
+measurements), and N_L includes the
 risk-aware scheduler's ULAP passes at VLA decisions (`risk_evals`, App. D); see ulap.analysis.costs.
 ACT / SP-VLA / RT-Cache conditions have their own local path, so the `profiles` (ULAP local devices) skip them;
-comparison_costs.csv prices every local path with its own profile (paper Fig. jepa-spvla), and with act.enabled
+comparison_costs.csv prices every local path with its own profile (paper the prior-methods comparison figure), and with act.enabled
 ACT's local path is measured here too (measured.json 'act'; costs_measured.csv profile this_machine_act)."""
 from __future__ import annotations
 

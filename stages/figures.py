@@ -28,7 +28,7 @@ def run(ctx):
         made["frontier_suites"] = build_frontier([r for r in summary if r["task"] == "ALL"] + suites, out,
                                                  name="frontier_suites", title="Success rate vs VLA-call reduction")
     overall = [r for r in summary if r["task"] == "ALL"]
-    if any(r["family"] in PRIOR_METHODS for r in overall):  # paper §4.2, Fig. jepa-spvla
+    if any(r["family"] in PRIOR_METHODS for r in overall):  # paper §4.2, the prior-methods comparison figure
         made["baselines"] = build_baselines(overall, out)
     latency = LATENCY.read(ev.file("latency.csv"))
     if latency:
@@ -40,7 +40,7 @@ def run(ctx):
     if priced:
         made["costs"] = build_costs(priced, out)
     compared = [r for r in COMPARISON_COSTS.read(costs.file("comparison_costs.csv"))
-                if r["time_per_success_s"] is not None]   # paper Fig. jepa-spvla: each local path at its own profile
+                if r["time_per_success_s"] is not None]   # paper the prior-methods comparison figure: each local path at its own profile
     if any(r["family"] in PRIOR_METHODS for r in compared):
         made["baselines_costs"] = build_costs(compared, out, name="baselines_costs", table="comparison_costs")
     replay = [r for r in REPLAY.read(ctx.input("replay").file("replay.csv"))

@@ -1,5 +1,5 @@
-"""Costs of the prior-method comparison (paper App. B "Successful-episode inference costs", Fig.
-jepa-spvla): each local path priced with its own device profile, all sharing one VLA device.
+"""Costs of the prior-method comparison (paper App. B "Successful-episode inference costs", its
+prior-methods comparison figure): each local path priced with its own device profile, all sharing one VLA device.
 
 T_i = N_V t_V + N_L t_L as in `ulap.analysis.costs`; for ACT, N_L counts ACT queries priced with the paper's
 A6000 ACT figure (24.503 ms / 2.7668 J per query, App. B); for SP-VLA, N_L counts extrapolated actions and t_L is the

@@ -7,7 +7,7 @@ the condition's successful episodes; reductions are 1 - cost / cost of the refer
 The local path is priced per family: rows whose local path runs one ULAP member (single, risk) with the
 profile's single-predictor device `local`, rows running K >= 2 members (ensemble, risk_ensemble,
 latency_ulap with K members) with its `local_ensemble` device, which must have been measured with
-exactly K members (Table tab:jetson-single-ensemble prints both, 19.73 ms / 0.1140 J single and
+exactly K members (App. 'Real robot x GR00T N1.7', the measured Jetson Orin Nano costs table prints both, 19.73 ms / 0.1140 J single and
 20.72 ms / 0.1221 J for the two-member ensemble). A profile with no figure for a row's member count
 does not price that row (`unpriced_conditions`) rather than price it with another path's figure.
 

@@ -1,4 +1,4 @@
-"""The report's "Baselines in the hybrid framework" table (paper §4.2, Fig. jepa-spvla): VLA-only,
+"""The report's "Baselines in the hybrid framework" table (paper §4.2, the prior-methods comparison figure): VLA-only,
 every ACT / SP-VLA / RT-Cache condition and the best VLA-ULAP ones, with success, retention, call reduction
 (summary.csv, task ALL) and the time per successful episode of the comparison cost profiles
 (comparison_costs.csv, ulap/analysis/comparison_costs.py). Speedup = VLA-only time / method time (the paper's

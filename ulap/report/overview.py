@@ -241,7 +241,7 @@ PAPER_ENSEMBLE = "mean +0.99 pp (GR00T), +0.68 pp (VLA-JEPA)"        # §4.1, ov
 PAPER_LONGER = ("SmolVLA on LIBERO: H 20 -> 50 open loop 64.88 % -> 50.25 % at 53.4 % fewer calls; VLA-ULAP "
                 "65.00 % at 56.9 % (App. F)")
 PAPER_DOMINANCE = ("a better observed frontier than ACT, SP-VLA and RT-Cache "
-                   "(LIBERO x VLA-JEPA)")                                  # §4.2, Fig. jepa-spvla
+                   "(LIBERO x VLA-JEPA)")                                  # §4.2, the prior-methods comparison figure
 PAPER_LATENCY_GAIN = "+11.0 / +15.5 pp (LIBERO-Safety, two tasks)"       # §4.5, Table ulap-safety
 PAPER_REAL_ROBOT = "R = 70.3 % / 71.9 % (ping-pong / glue-stick), more successes than GR00T-only"   # §4.6
 ALPHA = 0.05

@@ -167,7 +167,7 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
     out.append({"title": "Cost per successful episode",
                 "text": "T = N_V t_V + N_L t_L and E = N_V e_V + N_L e_L per successful episode (paper App. B), "
                         "priced with the paper's device profiles; each row's local path is priced with the device "
-                        "of its member count (single vs ensemble, Table tab:jetson-single-ensemble), rows a profile "
+                        "of its member count (single vs ensemble, App. 'Real robot x GR00T N1.7', the measured Jetson Orin Nano costs table), rows a profile "
                         "has no figure for are left out, and N_L includes the risk-aware scheduler's ULAP passes at "
                         "VLA decisions (risk evals, App. D). This machine's own latencies and the costs they give "
                         "are wall-clock measurements: they live in the costs artifact's volatile files "
@@ -206,7 +206,7 @@ BASELINES = [("condition", "text"), ("task", "text"), ("selection", "text"), ("e
 
 
 def baselines_section(inp, summary: list[dict], key: dict) -> list[dict]:
-    """Paper §4.2 / Fig. jepa-spvla: ACT, SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
+    """Paper §4.2 / the prior-methods comparison figure: ACT, SP-VLA and RT-Cache next to VLA-only and the best VLA-ULAP settings."""
     if not any(r["family"] in PRIOR_METHODS for r in summary):
         return []
     priced = (COMPARISON_COSTS.read(inp.file("costs", "comparison_costs.csv"))

@@ -3,7 +3,7 @@
 Paper Fig. "ulap-fixed" / "ulap-fixed-suites": star + dashed line = VLA-only success rate,
 green band = >= 95 % retention, amber band = 90-95 % retention, orange circles = single
 predictor, raspberry squares = ensemble. App. "ulap-chunk-length": longer open-loop chunks
-vs VLA-ULAP on the same plane. §4.2 / Fig. "jepa-spvla": ACT, SP-VLA and RT-Cache as other families.
+vs VLA-ULAP on the same plane. §4.2 / the prior-methods comparison figure: ACT, SP-VLA and RT-Cache as other families.
 Input rows follow summary.csv / longer_chunk.csv (fractions in [0, 1]; csv strings accepted).
 """
 from __future__ import annotations
@@ -220,7 +220,7 @@ def build_frontier(rows, out_dir, *, name: str = "frontier", families=FRONTIER_F
 
 
 def build_baselines(rows, out_dir, *, name: str = "baselines", table: str = "summary") -> list[Path]:
-    """ACT, SP-VLA and RT-Cache next to VLA-ULAP on the same plane (paper §4.2, Fig. jepa-spvla)."""
+    """ACT, SP-VLA and RT-Cache next to VLA-ULAP on the same plane (paper §4.2, the prior-methods comparison figure)."""
     return build_frontier(rows, out_dir, name=name, families=BASELINE_PLOT_FAMILIES, per_task=False,
                           title="VLA-ULAP vs prior methods", table=table)
 
