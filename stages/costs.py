@@ -21,6 +21,7 @@ from ulap.analysis.costs import (
 )
 from ulap.io.tables import COMPARISON_COSTS, COSTS, EPISODES
 from ulap.jobs.profile import measure
+from ulap.training.artifact import TrainInfo
 
 from stages.inputs import base_policy
 
@@ -30,10 +31,10 @@ def run(ctx):
     _, profiles = load_cost_table(ctx.root / p["table"])
     all_rows = EPISODES.read(ctx.input("evaluate").file("episodes.csv"))
     rows = [r for r in all_rows if r["family"] not in OWN_LOCAL_PATH]  # their local path is not ULAP
-    info = json.loads(ctx.input("train").file("train.json").read_text())
+    info = TrainInfo.read(ctx.input("train").path)
     init = json.loads(ctx.input("audit").file("eval_states.json").read_text())[0]
     bench, ev = ctx.params["benchmark"], ctx.params["evaluate"]
-    members = sorted({1, info["members"]})   # the single predictor and the K-member ensemble
+    members = sorted({1, info.members})   # the single predictor and the K-member ensemble
     act = ctx.input("act")
     act_on = bool(json.loads(act.file("act.json").read_text()).get("enabled"))
     enc = ctx.params["encode"]
@@ -41,17 +42,17 @@ def run(ctx):
                                                        "backend": enc["backend"], "theia_path": enc["theia_path"]}}
                 if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
     measured = measure({**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
-                        "history_length": int(info.get("horizon", bench["chunk_length"])),   # train.horizon
+                        "history_length": info.horizon,   # train.horizon
                         "policy": base_policy(ctx), "train_dir": str(ctx.input("train").path),
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
-                        "task_index": info["tasks"].index(init["task"]),
+                        "task_index": info.task_index(init["task"]),
                         "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],
                                    "calls_per_block": p["calls_per_block"]}})
     (ctx.out / "measured.json").write_text(json.dumps(measured, indent=1, sort_keys=True) + "\n")
     out, used = [], {}
     for name in p["profiles"]:
         if name == "this_machine":
-            prof = measured_profile(measured, info["members"])
+            prof = measured_profile(measured, info.members)
         elif name in profiles:
             prof = profiles[name]
         else:

@@ -32,16 +32,17 @@ from ulap.io.tables import (
 from ulap.jobs.evaluate import evaluate_episode, evaluation_items
 from ulap.predictor.model import ULAPConfig, config_parameters
 from ulap.sim.benchmark import get_benchmark
+from ulap.training.artifact import TrainInfo
 
 from stages.inputs import base_policy
 from stages.rollouts import by_task
 
 
-def rt_cache_memory(ctx, info: dict, tasks: list[str]) -> str:
+def rt_cache_memory(ctx, info: TrainInfo, tasks: list[str]) -> str:
     """RT-Cache memory (paper App. B) of the training-split successful teacher episodes (partition 0's
     train ids, the split ULAP member 0 trains on), written into this artifact; returns its directory."""
     feats = ctx.input("encode")
-    train_ids = set(info["partitions"][0]["train"])
+    train_ids = set(info.partitions[0]["train"])
     cache, episodes = build_memory(feats.path, FEATURES.read(feats.file("features.csv")), train_ids, tasks)
     for task, ids in episodes.items():
         ctx.require(f"RT-Cache memory of {task} from training-split episodes only", set(ids) <= train_ids,
@@ -51,12 +52,12 @@ def rt_cache_memory(ctx, info: dict, tasks: list[str]) -> str:
     return str(save_memory(cache, episodes, ctx.out / "rt_cache"))
 
 
-def sp_vla_calibration(ctx, info: dict, tasks: list[str], records: list[dict]) -> dict:
+def sp_vla_calibration(ctx, info: TrainInfo, tasks: list[str], records: list[dict]) -> dict:
     """SP-VLA x8 / x32 motion band (paper App. B: calibrated on 160 successful training/validation
     trajectories disjoint from evaluation, then frozen) from partition 0's train + val episodes (the test
     split left out), written into this artifact as sp_vla_calibration.json; returns it."""
     feats = ctx.input("encode")
-    part = info["partitions"][0]
+    part = info.partitions[0]
     allowed = set(part["train"]) | set(part["val"])
     cal = calibrate_sp_vla(feats.path, FEATURES.read(feats.file("features.csv")), allowed, tasks)
     used = {e for ids in cal["episodes"].values() for e in ids}
@@ -78,14 +79,14 @@ def disturbances(p) -> dict | None:
     return dict(p["benchmark"]["disturbances"]) if on else None
 
 
-def act_checkpoint(ctx, info: dict) -> str:
+def act_checkpoint(ctx, info: TrainInfo) -> str:
     """The act stage's checkpoint directory (paper App. B: ACT trained on ULAP's corpus and episode split)."""
     art = ctx.input("act")
     meta = json.loads(art.file("act.json").read_text())
     ctx.require("ACT baseline trained", bool(meta.get("enabled")),
                 "evaluate.baselines lists ACT conditions but the act artifact is empty (act.enabled = false)")
-    ctx.check("ACT episode split = ULAP member 0's", info["partitions"][0], meta["partition"])
-    ctx.check("ACT tasks = ULAP's", info["tasks"], meta["tasks"])
+    ctx.check("ACT episode split = ULAP member 0's", info.partitions[0], meta["partition"])
+    ctx.check("ACT tasks = ULAP's", info.tasks, meta["tasks"])
     return str(art.path)
 
 
@@ -110,7 +111,7 @@ def ulap_parameters(member_json) -> int:
 
 
 def run(ctx):
-    info = json.loads(ctx.input("train").file("train.json").read_text())
+    info = TrainInfo.read(ctx.input("train").path)
     records = json.loads(ctx.input("audit").file("eval_states.json").read_text())
     p = ctx.params
     memory = (lambda: rt_cache_memory(ctx, info, list(p["evaluate"]["tasks"])))
@@ -145,7 +146,7 @@ def run(ctx):
     (ctx.out / "benchmark.json").write_text(json.dumps({   # what the report labels this chain with
         "name": p["benchmark"]["name"], "suite": p["benchmark"]["suite"], "suite_of": suite_of,
         "eval_placement": p["initial_states"]["eval_placement"], "policy": p["collect"]["policy"],
-        "disturbances": disturbances(p) is not None, "members": info["members"],
+        "disturbances": disturbances(p) is not None, "members": info.members,
         "chunk_length": p["benchmark"]["chunk_length"], "base": base_summary(ctx),
         "ulap_parameters": ulap_parameters(ctx.input("train").file("members/0/member.json"))},
         indent=1, sort_keys=True) + "\n")

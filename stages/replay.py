@@ -2,7 +2,6 @@
 held-out test episodes, with the exact oracle bound (paper App. D; oracle: beyond the paper)."""
 from __future__ import annotations
 
-import json
 import math
 
 from safetensors.numpy import load_file
@@ -14,14 +13,15 @@ from ulap.io.episodes import read_episode
 from ulap.io.tables import COLLECT_EPISODES, FEATURES, REPLAY, REPLAY_DETAILS
 from ulap.jobs.collect import action_layout
 from ulap.jobs.evaluate import risk_model
+from ulap.training.artifact import TrainInfo
 from ulap.training.checkpoint import load_member
 
 
 def run(ctx):
     p, H = ctx.params["replay"], ctx.params["benchmark"]["chunk_length"]
     train, feats, col = ctx.input("train"), ctx.input("encode"), ctx.input("collect")
-    info = json.loads(train.file("train.json").read_text())
-    if all(t in ctx.params["benchmark"]["exec_horizon"] for t in info["tasks"]):   # e.g. manifests/latency.toml
+    info = TrainInfo.read(train.path)
+    if all(t in ctx.params["benchmark"]["exec_horizon"] for t in info.tasks):   # e.g. manifests/latency.toml
         # no task decides every H steps: nothing to replay against the fixed schedule
         REPLAY.write(ctx.out / "replay.csv", [])
         REPLAY_DETAILS.write(ctx.out / "replay_details.csv", [])
@@ -31,7 +31,7 @@ def run(ctx):
     ctx.require("embedding-risk bank trained", "risk.json" in train.files,
                 "train has no embedding-risk bank (no validation episodes): raise collect.attempts")
     risk = risk_model(str(train.path))
-    part = info["partitions"][0]
+    part = info.partitions[0]
     episodes = {r["init_id"]: r for r in COLLECT_EPISODES.read(col.file("episodes.csv"))}
     sets = {"test": [], "val": []}
     for row in FEATURES.read(feats.file("features.csv")):
@@ -43,7 +43,7 @@ def run(ctx):
         actions = read_episode(col.file(episodes[row["init_id"]]["file"]), images=False)["actions"]
         bench = ctx.params["benchmark"]["name"]
         layout = None if bench == "robosuite" else action_layout(bench, row["task"])  # None: robosuite's layout
-        traj = trajectory(arrays, actions, row["task"], info["tasks"].index(row["task"]), H, member, risk,
+        traj = trajectory(arrays, actions, row["task"], info.task_index(row["task"]), H, member, risk,
                           row["init_id"], layout=layout)
         if traj is not None:
             sets[split].append(traj)

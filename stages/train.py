@@ -9,6 +9,7 @@ from safetensors.numpy import save_file
 
 from ulap.io.tables import FEATURES, write_csv
 from ulap.jobs.train import examples_for, fit_risk_bank, train_job
+from ulap.training.artifact import TrainInfo
 from ulap.training.checkpoint import TIMING_FILE, save_member, selected_row
 from ulap.training.dataset import compute_stats, member_partitions
 
@@ -52,11 +53,10 @@ def run(ctx):
         arrays, meta = risk.to_arrays()
         save_file(arrays, str(ctx.out / "risk.safetensors"))
         (ctx.out / "risk.json").write_text(json.dumps(meta, sort_keys=True) + "\n")
-    info = {"tasks": tasks, "members": tp["members"], "encoder": enc["encoder"], "grid": enc["grid"],
-            "encoder_kwargs": {"source": enc["theia_path"]} if enc["encoder"] == "theia-tiny" and enc["theia_path"] else {},
-            "horizon": horizon, "examples": len(ex), "risk_k": k_nn,
-            "partitions": [p.to_dict() for p in parts],
-            "selected_epochs": [r["member"].selected_epoch for r in results]}
-    (ctx.out / "train.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    info = TrainInfo(tasks=tasks, members=tp["members"], encoder=enc["encoder"], grid=enc["grid"],
+                     encoder_kwargs={"source": enc["theia_path"]} if enc["encoder"] == "theia-tiny" and enc["theia_path"] else {},
+                     horizon=horizon, examples=len(ex), risk_k=k_nn, partitions=[p.to_dict() for p in parts],
+                     selected_epochs=[r["member"].selected_epoch for r in results])
+    info.write(ctx.out)
     ctx.count("examples", len(ex))
     ctx.count("episodes", len(episode_tasks))

@@ -201,7 +201,7 @@ def test_unloadable_predictor_degrades_to_vla_only(upstream, tmp_path, caplog):
             with RemotePolicy(proxy.url, expected_chunk_length=H) as pol:
                 pol.reset("lift", 0)
                 assert np.array_equal(pol.act(make_obs(0)), in_process_dummy([make_obs(0)])[0])
-            assert proxy.mode == "vla_only" and "KeyError" in proxy.predictor_error
+            assert proxy.mode == "vla_only" and "train.json: missing fields ['encoder', 'grid', 'members', 'tasks']" in proxy.predictor_error
     assert "serving VLA-only" in caplog.text
 
 

@@ -55,12 +55,12 @@ from ulap.control.conditions import Condition
 from ulap.control.controllers import HybridController
 from ulap.control.schedulers import format_fraction, parse_fraction
 from ulap.io.observation import IMAGE, STATE, WRIST_IMAGE
-from ulap.jobs.evaluate import local_predictor, risk_model
 from ulap.policies.base import PolicyMetadata, check_chunk
 from ulap.remote.client import InfrastructureError, RemotePolicy, RemotePolicyError
 from ulap.remote.groot import GrootPolicy, parse_groot_spec, served_groot_url
 from ulap.remote.server import DEFAULT_MAX_REQUEST_BYTES, PolicyServer, one_line
 from ulap.sim.tasks import TASKS
+from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
 log = logging.getLogger("ulap.deploy.proxy")
 
@@ -112,16 +112,16 @@ def load_predictor(cfg: ProxyConfig) -> Predictor:
 
     parse_fraction(cfg.rho)
     d = Path(cfg.predictor)
-    info = json.loads((d / "train.json").read_text())
-    members = int(cfg.members or info["members"])
-    if not 1 <= members <= int(info["members"]):
-        raise ValueError(f"--members {members}: the artifact has {info['members']}")
-    local = local_predictor(str(d), members, cfg.backend, cfg.threads)
-    risk = risk_model(str(d)) if cfg.scheduler == "credit" else None
+    info = TrainInfo.read(d)
+    members = int(cfg.members or info.members)
+    if not 1 <= members <= info.members:
+        raise ValueError(f"--members {members}: the artifact has {info.members}")
+    local = load_local_predictor(d, members, cfg.backend, cfg.threads)
+    risk = load_risk(d) if cfg.scheduler == "credit" else None
     c = local.ensemble.config
     if c.num_views != 2:
         raise ValueError(f"predictor uses {c.num_views} views; the proxy sends the primary and wrist views")
-    return Predictor(local, risk, list(info["tasks"]), int(c.horizon), members)
+    return Predictor(local, risk, list(info.tasks), int(c.horizon), members)
 
 
 # ---- per-connection statistics -----------------------------------------------------------------

@@ -10,12 +10,7 @@ action layout reaches the local path (bounds, gripper dims) and the controllers 
 """
 from __future__ import annotations
 
-import json
-import tempfile
-from pathlib import Path
 from typing import Callable
-
-from safetensors.numpy import load_file
 
 from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.baselines.conditions import baseline_conditions, load_memory, needs_calibration
@@ -33,11 +28,10 @@ from ulap.jobs.cache import cached
 from ulap.jobs.collect import INFRA_RETRIES, benchmark_metadata, build_policy, env_for, task_info
 from ulap.jobs.encode import encoder_for
 from ulap.predictor.device import torch_threads
-from ulap.predictor.encoders import make_encoder
 from ulap.predictor.local_path import LocalPredictor
 from ulap.remote.client import InfrastructureError
 from ulap.sim.initial_states import record_benchmark, reset_to_record
-from ulap.training.checkpoint import load_member
+from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
 __all__ = ["Condition", "evaluate_episode", "evaluation_items", "grid_conditions", "latency_conditions", "local_predictor", "risk_model"]
 
@@ -50,33 +44,14 @@ def grid_conditions(ev: dict, horizon: int, members: int) -> list[Condition]:
 
 
 def local_predictor(train_dir: str, members: int, backend: str, threads: int, layout=None) -> LocalPredictor:
-    """The first `members` trained members as a LocalPredictor, once per process. `layout` (the env's
-    ActionLayout) gives the bounds and gripper dims the chunks are combined with (App. B); None:
-    robosuite's [-1, 1] with the last dim the gripper."""
-    def build():
-        info = json.loads((Path(train_dir) / "train.json").read_text())
-        loaded = [load_member(Path(train_dir) / f"members/{k}") for k in range(members)]
-        encoder = make_encoder(info["encoder"], grid=info["grid"], **info.get("encoder_kwargs", {}))
-        onnx_dir = tempfile.mkdtemp(prefix="ulap-local-") if backend != "torch" else None  # per process
-        return LocalPredictor(encoder, loaded, backend=backend, threads=threads, onnx_dir=onnx_dir,
-                              **({"layout": layout} if layout is not None else {}))
-
-    def build_at_threads():   # the ONNX export folds constants with torch, whose results depend on the count
-        with torch_threads(threads):
-            return build()
-    return cached("local_predictor", (train_dir, members, backend, threads, layout), build_at_threads)
+    """The first `members` trained members as a LocalPredictor (ulap.training.artifact), once per process."""
+    return cached("local_predictor", (train_dir, members, backend, threads, layout),
+                  lambda: load_local_predictor(train_dir, members, backend, threads, layout))
 
 
 def risk_model(train_dir: str) -> EmbeddingRisk:
-    def build():
-        path = Path(train_dir) / "risk.json"
-        if not path.is_file():
-            raise ValueError(f"{path}: missing: the risk-aware scheduler (App. D) needs train's embedding-risk "
-                             f"bank, which train writes only with validation episodes (set evaluate.risk_aware "
-                             f"= false, or collect more successful rollouts)")
-        meta = json.loads(path.read_text())
-        return EmbeddingRisk.from_arrays(load_file(str(Path(train_dir) / "risk.safetensors")), meta)
-    return cached("risk_model", train_dir, build)
+    """The train artifact's embedding-risk bank (App. D), once per process."""
+    return cached("risk_model", train_dir, lambda: load_risk(train_dir))
 
 
 def _resources(item: dict):
@@ -154,7 +129,7 @@ def _evaluate_episode(item: dict) -> dict:
     return out
 
 
-def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: int, info: dict,
+def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: int, info: TrainInfo,
                      records: list[dict], train_dir: str, rt_cache_memory: Callable[[], str],
                      sp_vla_calibration: Callable[[], dict] | None = None, *, benchmark: str | None = None,
                      disturbances: dict | None = None, act_dir: Callable[[], str] | None = None):
@@ -165,7 +140,7 @@ def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: 
     each is called only if a condition needs it.
     `benchmark` / `disturbances` (ulap/sim/benchmark.py, ulap/sim/disturbances.py) go into every item
     when given; without them the worker takes the records' benchmark and no disturbances."""
-    H, K = bench["chunk_length"], info["members"]
+    H, K = bench["chunk_length"], info.members
     by_task: dict[str, list] = {}
     for r in records:
         by_task.setdefault(r["task"], []).append(r)
@@ -174,7 +149,7 @@ def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: 
         lat = ev["latency"]
         plan += [(c, [lat["task"]], lat["episodes"]) for c in latency_conditions(lat, K)]
     # the local path's history: its trained horizon (train.horizon; paper App. LIBERO-Safety: 5 of a 10-action VLA chunk)
-    common = {"camera_size": bench["camera_size"], "chunk_length": H, "history_length": int(info.get("horizon", H)),
+    common = {"camera_size": bench["camera_size"], "chunk_length": H, "history_length": info.horizon,
               "stride": bench["stride"],
               "policy": policy, "train_dir": train_dir, "backend": ev["backend"], "threads": ev["threads"]}
     if benchmark is not None:
@@ -201,7 +176,7 @@ def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: 
         n = 0
         for task in tasks:
             for rec in by_task[task][:count]:
-                items.append(dict(common, condition=cond.to_dict(), init=rec, task_index=info["tasks"].index(task),
+                items.append(dict(common, condition=cond.to_dict(), init=rec, task_index=info.task_index(task),
                                   save_episode=n < ev["recordings_per_condition"]))
                 n += 1
     return items, tasks_of, inits_of

@@ -27,6 +27,7 @@ from ulap.io.tables import (
     SUMMARY,
 )
 from ulap.report.baselines_table import baseline_table
+from ulap.training.artifact import TrainInfo
 
 UPSTREAM = ("collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures", "claims")
 
@@ -82,11 +83,11 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
         teacher.append({"task": task, "episodes": len(mine), "successes": n_ok, "success_rate": n_ok / len(mine),
                         "policy_calls": sum(r["policy_calls"] for r in mine)})
     audit = AUDIT.read(inp.file("audit", "audit.csv"))
-    train = json.loads(inp.file("train", "train.json").read_text())
+    train = TrainInfo.read(inp.file("train", "train.json").parent)
     out = [{"title": "Data: teacher rollouts and initial-state audit",
             "text": [f"Manifest {manifest}. Base policy: {policy}. "
-                     f"ULAP: {train['members']} member(s), {train['examples']} training examples, "
-                     f"selected epochs {train['selected_epochs']}."],
+                     f"ULAP: {train.members} member(s), {train.examples} training examples, "
+                     f"selected epochs {train.selected_epochs}."],
             "tables": [table("teacher", "Teacher (VLA stand-in) on the train initial states", teacher,
                              [("task", "text"), ("episodes", "int"), ("successes", "int"),
                               ("success_rate", "percent:1"), ("policy_calls", "int")], [key["collect"]]),
