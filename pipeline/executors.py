@@ -9,7 +9,9 @@ later map call of the same stage instead of being rebuilt per call. Each map run
 (`begin(scope)`, the engine's stage instance and key): the first item of a new scope in a process
 calls the application's `release` hook (its caches let go of the previous stage's resources), hands
 freed memory back to the system and starts a new peak-memory window, so a worker holds one stage's
-resources at a time and reports its peak resident memory per stage (`peaks_mb()`).
+resources at a time and reports its peak resident memory per stage (`peaks_mb()`). What a process
+cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope local
+workers resident above `recycle_mb` are replaced by fresh ones.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from pipeline.errors import PipelineError
 from pipeline.progress import Progress
 
 EXECUTORS = ("local", "ray")
+RECYCLE_MB = 1000.0   # a local worker above this at a stage boundary is replaced (1 s to start one)
 
 
 def default_workers() -> int:
@@ -92,7 +95,7 @@ def _call(fn, item):   # Ray remote functions must be plain functions
 
 class Executor:
     def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None,
-                 release: str = ""):
+                 release: str = "", recycle_mb: float = RECYCLE_MB):
         if kind not in EXECUTORS:
             raise PipelineError(f"--executor: unknown executor '{kind}'; expected one of {', '.join(EXECUTORS)}")
         if workers is not None and workers < 1:
@@ -105,12 +108,31 @@ class Executor:
         self.release = release     # the application's "module:function" that drops a scope's resources
         self._scope = None
         self._peaks: dict[int, float] = {}
+        self.recycle_mb = recycle_mb
+        self.recycled = 0          # worker pools replaced at a stage boundary (tests, logs)
 
     def begin(self, scope) -> None:
         """Start a scope (one stage instance): later map items run in it; peaks are counted afresh."""
         self._scope = scope
         self._peaks = {}
+        if self._pool is not None and max(self.worker_rss_mb().values(), default=0.0) > self.recycle_mb:
+            self._close_pool()             # the next map starts fresh workers
+            self.recycled += 1
         enter_scope(scope, self.release)   # in-process items and the stage body share this process
+
+    def worker_rss_mb(self) -> dict[int, float]:
+        """{pid: resident MB} of the live local worker processes (empty without a pool or /proc)."""
+        procs = getattr(self._pool, "_processes", None) or {}
+        out = {}
+        for pid in list(procs):
+            try:
+                with open(f"/proc/{pid}/status") as fh:
+                    kb = next((int(l.split()[1]) for l in fh if l.startswith("VmRSS:")), None)
+            except (OSError, ValueError):
+                continue
+            if kb is not None:
+                out[pid] = kb / 1024
+        return out
 
     def peaks_mb(self) -> dict[int, float]:
         """{pid: peak resident MB} of every process that ran an item of the current scope."""

@@ -79,3 +79,29 @@ def test_without_a_scope_nothing_is_released():
         ex.close()
         release_held()
     assert second[0] == first[-1] + 1
+
+
+def test_workers_grown_past_the_bound_are_replaced_at_the_next_scope():
+    ex = Executor("local", 2, release=f"{__name__}:release_held", recycle_mb=400)
+    try:
+        ex.begin("small")
+        first = {p for _, p in ex.map(pid_of, list(range(4)))}
+        ex.begin("still-small")                       # workers far below the bound: kept
+        assert ex.recycled == 0 and {p for _, p in ex.map(pid_of, list(range(4)))} <= first
+        ex.map(hold_forever, [600] * 2)               # each worker that ran one now holds 600 MB
+        assert max(ex.worker_rss_mb().values()) > 400
+        ex.begin("next")
+        fresh = {p for _, p in ex.map(pid_of, list(range(4)))}
+    finally:
+        ex.close()
+    assert ex.recycled == 1 and not fresh & first
+
+
+_FOREVER: list = []
+
+
+def hold_forever(item):
+    block = bytearray(item << 20)
+    block[::4096] = b"x" * len(block[::4096])   # touch every page so it is resident
+    _FOREVER.append(block)
+    return item
