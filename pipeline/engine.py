@@ -49,7 +49,7 @@ from pipeline.params import (
     field_annotation,
     params_view,
 )
-from pipeline.stage import Context, InputArtifact, ManifestGuard
+from pipeline.stage import Context, InputArtifact, ManifestGuard, check_outputs
 from pipeline.store import Record, Store
 
 
@@ -315,11 +315,13 @@ class Engine:
                           manifest=ManifestGuard(self.manifest, name, stage.reads_manifest_name),
                           inputs=inputs, mapper=self.executor.map, key=res.key, root=self.app.root,
                           variant=inst.variant, variant_overrides=res.parts.get("variants", {}),
-                          gathered=stage.deps_all_variants)
+                          gathered=stage.deps_all_variants, declared=(*stage.outputs, *stage.optional_outputs))
             t0 = time.time()
             self.executor.begin(f"{name}@{res.key}")
             try:
                 stage.function()(ctx)
+                check_outputs(name, [p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file()],
+                              stage.outputs, stage.optional_outputs)
                 for rel in sorted(ctx.volatile):
                     if not (tmp / rel).is_file():
                         raise PipelineError(f"stage '{name}' marked '{rel}' volatile but did not write it")

@@ -1,6 +1,7 @@
 """What a stage is, and the context it runs in."""
 from __future__ import annotations
 
+import fnmatch
 import importlib
 import json
 import math
@@ -12,6 +13,23 @@ from typing import Any, Callable
 from pipeline.errors import CheckFailed, PipelineError
 from pipeline.hashing import canonical_json, sha256_text
 from pipeline.params import normalize_keys
+
+
+def declared(rel: str, patterns) -> bool:
+    """Whether the artifact-relative path `rel` matches one of the output patterns."""
+    return any(fnmatch.fnmatchcase(rel, pat) for pat in patterns)
+
+
+def check_outputs(stage: str, files: list[str], outputs, optional) -> None:
+    """One-line errors for a written file no pattern declares and a required output never written."""
+    if not outputs and not optional:
+        return
+    for rel in sorted(files):
+        if not declared(rel, (*outputs, *optional)):
+            raise PipelineError(f"stage '{stage}' wrote '{rel}', which it does not declare (Stage outputs)")
+    for pat in outputs:
+        if not any(fnmatch.fnmatchcase(rel, pat) for rel in files):
+            raise PipelineError(f"stage '{stage}' did not write its declared output '{pat}'")
 
 
 @dataclass(frozen=True)
@@ -45,6 +63,12 @@ class Stage:
     `after` names order-only dependencies: they run (and must pass their checks) before this stage, but
     their content never enters its key and the stage cannot read them (e.g. encode waits for the
     initial-state audit, yet its features do not depend on the eval states).
+
+    Outputs: `outputs` names the files the stage writes (paths relative to its artifact, `*` matching
+    any run of characters, "/" included; e.g. "episodes/*.mcap"), each of which must be written at
+    least once; `optional_outputs` those it writes only in some configurations. With either declared,
+    the engine refuses a file the stage wrote but did not declare, and a declared output it did not
+    write, and `ctx.output(rel)` refuses an undeclared name before anything is written.
     """
 
     name: str
@@ -61,9 +85,12 @@ class Stage:
     deps_all_variants: tuple[str, ...] = ()
     gather_groups: tuple[str, ...] = ()
     after: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
+    optional_outputs: tuple[str, ...] = ()
 
     def __post_init__(self):
-        for f in ("deps", "sections", "params", "env_keys", "deps_all_variants", "gather_groups", "after"):
+        for f in ("deps", "sections", "params", "env_keys", "deps_all_variants", "gather_groups", "after",
+                  "outputs", "optional_outputs"):
             v = getattr(self, f)
             if isinstance(v, str):
                 raise ValueError(f"stage '{self.name}': {f} must be a tuple of strings, got the string {v!r}")
@@ -185,6 +212,23 @@ class Context:
     variant: str = ""                # the variant this instance runs ("" = the base manifest)
     variant_overrides: dict[str, dict] = field(default_factory=dict)  # gathering stages: {variant: {dotted: value}}
     gathered: tuple[str, ...] = ()   # Stage.deps_all_variants
+    declared: tuple[str, ...] = ()   # Stage.outputs + optional_outputs (empty: undeclared, anything goes)
+
+    def output(self, rel: str) -> Path:
+        """The path to write the declared output `rel` to (its folder created)."""
+        if self.declared and not declared(rel, self.declared):
+            raise PipelineError(f"stage '{self.stage}': output '{rel}' is not declared (Stage outputs)")
+        path = self.out / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def output_dir(self, rel: str) -> Path:
+        """The folder `rel` (created) for outputs declared under it, e.g. "figures" for "figures/*"."""
+        if self.declared and not any(pat.startswith(rel.rstrip("/") + "/") for pat in self.declared):
+            raise PipelineError(f"stage '{self.stage}': no output is declared under '{rel}/' (Stage outputs)")
+        path = self.out / rel
+        path.mkdir(parents=True, exist_ok=True)
+        return path
 
     def mark_volatile(self, rel: str) -> None:
         """A timing file: verified like any output, but left out of downstream keys (and unreadable as an

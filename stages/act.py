@@ -29,7 +29,7 @@ from ulap.training.dataset import compute_stats, member_partitions
 def run(ctx):
     a, bench = ctx.params["act"], ctx.params["benchmark"]
     if not a["enabled"]:
-        (ctx.out / META).write_text(json.dumps({"format": FORMAT, "enabled": False}, sort_keys=True) + "\n")
+        ctx.output(META).write_text(json.dumps({"format": FORMAT, "enabled": False}, sort_keys=True) + "\n")
         ctx.count("enabled", 0)
         return
     feats = ctx.input("encode")
@@ -52,8 +52,8 @@ def run(ctx):
     seconds = time.perf_counter() - t0
     save_act(ctx.out, trained)
     cols = [c for c in CURVE_COLUMNS if c != "seconds"]      # wall clock goes to the volatile timing.json
-    write_csv(ctx.out / "curves.csv", cols, [{c: r[c] for c in cols} for r in trained.curves])
-    (ctx.out / "timing.json").write_text(json.dumps({"train_seconds": seconds, "epoch_seconds":
+    write_csv(ctx.output("curves.csv"), cols, [{c: r[c] for c in cols} for r in trained.curves])
+    ctx.output("timing.json").write_text(json.dumps({"train_seconds": seconds, "epoch_seconds":
                                                      [r["seconds"] for r in trained.curves]}, indent=1) + "\n")
     ctx.mark_volatile("timing.json")
     again = load_act(ctx.out)

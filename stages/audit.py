@@ -39,12 +39,12 @@ def run(ctx):
         report["skipped"] = skipped
         ctx.require("train/eval disjointness of dataset episodes", True,
                     f"skipped for {len(skipped)} train episode(s), first {skipped[0]['train_id']}: {skipped[0]['reason']}")
-    (ctx.out / "eval_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
-    (ctx.out / "audit.json").write_text(json.dumps(report, sort_keys=True, indent=1) + "\n")
+    ctx.output("eval_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
+    ctx.output("audit.json").write_text(json.dumps(report, sort_keys=True, indent=1) + "\n")
     rows = [{"task": t, "train": e["train"], "eval": e["eval"], "min_linf": e["min_distance"],
              "nearest_train": (e["nearest"] or [{}])[0].get("train_id", ""),
              "nearest_eval": (e["nearest"] or [{}])[0].get("eval_id", "")} for t, e in sorted(report["tasks"].items())]
-    AUDIT.write(ctx.out / "audit.csv", rows)
+    AUDIT.write(ctx.output("audit.csv"), rows)
     for r in rows:
         ctx.count(f"min_linf/{r['task']}", r["min_linf"])
     v = report["violations"]

@@ -30,15 +30,15 @@ def run(ctx):
     bench, base = p["benchmark"], p["base"]
     enc = {"encoder": base["encoder"], "grid": base["grid"], "backend": base["backend"], "theia_path": ""}
     if p["collect"]["policy"] != "learned":
-        (ctx.out / META).write_text(json.dumps({"format": FORMAT, "enabled": False}, sort_keys=True) + "\n")
+        ctx.output(META).write_text(json.dumps({"format": FORMAT, "enabled": False}, sort_keys=True) + "\n")
         ctx.count("enabled", 0)
         return
     tasks = list(bench["tasks"])
     items = [dict(i, stride=base["stride"]) for i in
              episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
     rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations", group=by_task), "demos")
-    COLLECT_EPISODES.write(ctx.out / "demos.csv", rows)
-    (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
+    COLLECT_EPISODES.write(ctx.output("demos.csv"), rows)
+    ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
     ctx.check("demonstrations", len(tasks) * base["demos"], len(rows))
     for suite, members in teacher_suites(bench).items():
         mine = [r for r in rows if r["task"] in members]
@@ -46,7 +46,7 @@ def run(ctx):
         ctx.count(f"demo_success_rate/{suite}", round(rate, 6))
 
     ok = [r for r in rows if r["success"] == 1]
-    feats = ctx.map(encode_episode, [{"path": str(ctx.out / r["file"]), "encoder": enc["encoder"], "grid": enc["grid"],
+    feats = ctx.map(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
                                       "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
                     desc="demonstration features")
     index = {t: i for i, t in enumerate(tasks)}
@@ -72,8 +72,8 @@ def run(ctx):
                      "stride": base["stride"],
                      "train_settings": settings.to_dict()})
     cols = [c for c in CURVE_COLUMNS if c != "seconds"]
-    write_csv(ctx.out / "curves.csv", cols, [{c: r[c] for c in cols} for r in trained.curves])
-    (ctx.out / "timing.json").write_text(json.dumps({"train_seconds": seconds, "epoch_seconds":
+    write_csv(ctx.output("curves.csv"), cols, [{c: r[c] for c in cols} for r in trained.curves])
+    ctx.output("timing.json").write_text(json.dumps({"train_seconds": seconds, "epoch_seconds":
                                                      [r["seconds"] for r in trained.curves]}, indent=1) + "\n")
     ctx.mark_volatile("timing.json")
 

@@ -10,8 +10,8 @@ from ulap.report.claims import audit, load_ledger, summary, write_markdown
 def run(ctx):
     rel = ctx.params["claims"]["ledger"]
     results = audit(load_ledger(ctx.root / rel), rel)
-    write_markdown(results, ctx.out / "claims.md")
-    with open(ctx.out / "claims.csv", "w", newline="") as f:
+    write_markdown(results, ctx.output("claims.md"))
+    with open(ctx.output("claims.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(CLAIMS.names)  # csv.writer's default \r\n line ends, kept for byte stability
         for r in results:

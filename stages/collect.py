@@ -20,8 +20,8 @@ def run(ctx):
         return run_import(ctx)
     items = episode_items(ctx.params, policy=base_policy(ctx), split=init["train_set"], attempts=col["attempts"])
     rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="episodes", group=by_task), "episodes")
-    COLLECT_EPISODES.write(ctx.out / "episodes.csv", rows)
-    (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
+    COLLECT_EPISODES.write(ctx.output("episodes.csv"), rows)
+    ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
 
     ctx.check("episodes", len(bench["tasks"]) * col["attempts"], len(rows))
     ctx.check("policy calls = decisions", sum(r["decisions"] for r in rows), sum(r["policy_calls"] for r in rows))
@@ -60,7 +60,7 @@ def check_interleaving(ctx) -> None:
               "disturbances": dict(bench["disturbances"]) if bench["disturbances"] else None} for t in bench["tasks"]]
     results = ctx.map(interleaving_job, items, desc="interleaving check", group=by_task)
     conditions = list(results[0]["successes"]) if results else []
-    write_csv(ctx.out / "interleaving.csv", ["task", "episodes", *conditions, "passed"],
+    write_csv(ctx.output("interleaving.csv"), ["task", "episodes", *conditions, "passed"],
               [{"task": r["task"], "episodes": r["episodes"], **r["successes"], "passed": int(r["passed"])}
                for r in results])
     for r in results:
@@ -80,14 +80,12 @@ def run_import(ctx):
     rows, records = [], []
     for res in results:
         row = dict(res["row"], file=f"episodes/{res['row']['task']}/{res['row']['index']:04d}.mcap")
-        path = ctx.out / row["file"]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(res["mcap"])
+        ctx.output(row["file"]).write_bytes(res["mcap"])
         rows.append(row)
         state = res["record"].get("state")
         records.append(dict(res["record"], state=None if state is None else [float(x) for x in state]))
-    COLLECT_EPISODES.write(ctx.out / "episodes.csv", rows)
-    (ctx.out / "initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
+    COLLECT_EPISODES.write(ctx.output("episodes.csv"), rows)
+    ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
 
     ctx.check("episodes = successful dataset episodes", sum(summary["successes"].values()), len(rows))
     ctx.check("unique episode files", len(rows), len({r["file"] for r in rows}))

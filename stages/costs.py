@@ -48,7 +48,7 @@ def run(ctx):
                         "task_index": info.task_index(init["task"]),
                         "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],
                                    "calls_per_block": p["calls_per_block"]}})
-    (ctx.out / "measured.json").write_text(json.dumps(measured, indent=1, sort_keys=True) + "\n")
+    ctx.output("measured.json").write_text(json.dumps(measured, indent=1, sort_keys=True) + "\n")
     out, used = [], {}
     for name in p["profiles"]:
         if name == "this_machine":
@@ -69,8 +69,8 @@ def run(ctx):
     if "act" in measured and any(r["family"] == "act" for r in all_rows):
         used["this_machine_act"] = prof = measured_act_profile(measured)
         out += cost_rows([r for r in all_rows if r["family"] in ("vla_only", "act")], prof)
-    COSTS.write(ctx.out / "costs.csv", [r for r in out if r["profile"] not in (MEASURED, MEASURED_ACT)])
-    COSTS.write(ctx.out / "costs_measured.csv", [r for r in out if r["profile"] in (MEASURED, MEASURED_ACT)])
+    COSTS.write(ctx.output("costs.csv"), [r for r in out if r["profile"] not in (MEASURED, MEASURED_ACT)])
+    COSTS.write(ctx.output("costs_measured.csv"), [r for r in out if r["profile"] in (MEASURED, MEASURED_ACT)])
     ctx.mark_volatile("costs_measured.csv")
     ctx.mark_volatile("measured.json")
     comparison = {}
@@ -80,7 +80,7 @@ def run(ctx):
                              f"[profile.*] entry (known: {', '.join(sorted(profiles))})")
         comparison[path] = used[name] = profiles[name]
     compared = comparison_cost_rows(all_rows, comparison)
-    COMPARISON_COSTS.write(ctx.out / "comparison_costs.csv", compared)
+    COMPARISON_COSTS.write(ctx.output("comparison_costs.csv"), compared)
     out = out + compared
     # recompute every time per success from its primitives (App. B): mean over successful episodes, each
     # local path at the device of its member count, risk-only ULAP passes (App. D) as local calls

@@ -17,13 +17,12 @@ def run(ctx):
     rows = []
     for r, arrays in zip(episodes, results):
         rel = r["file"].replace("episodes/", "features/").replace(".mcap", ".safetensors")
-        (ctx.out / rel).parent.mkdir(parents=True, exist_ok=True)
-        save_file(arrays, str(ctx.out / rel))
+        save_file(arrays, str(ctx.output(rel)))
         rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(arrays["frame_steps"]),
                      "steps": len(arrays["actions"])})
         ctx.check(f"frames of {r['init_id']}", r["frames"], len(arrays["frame_steps"]))
         ctx.check(f"steps of {r['init_id']}", r["steps"], len(arrays["actions"]))
-    FEATURES.write(ctx.out / "features.csv", rows)
+    FEATURES.write(ctx.output("features.csv"), rows)
     shape = results[0]["features"].shape[1:] if results else ()
     ctx.count("episodes", len(rows))
     ctx.count("frames", sum(r["frames"] for r in rows))

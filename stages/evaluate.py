@@ -49,7 +49,7 @@ def rt_cache_memory(ctx, info: TrainInfo, tasks: list[str]) -> str:
                     f"episodes outside the training split: {sorted(set(ids) - train_ids)[:3]}")
         ctx.count(f"rt_cache/frames/{task}", int(cache.keys[task].shape[0]))
         ctx.count(f"rt_cache/episodes/{task}", len(ids))
-    return str(save_memory(cache, episodes, ctx.out / "rt_cache"))
+    return str(save_memory(cache, episodes, ctx.output_dir("rt_cache")))
 
 
 def sp_vla_calibration(ctx, info: TrainInfo, tasks: list[str], records: list[dict]) -> dict:
@@ -69,7 +69,7 @@ def sp_vla_calibration(ctx, info: TrainInfo, tasks: list[str], records: list[dic
     ctx.count("sp_vla/calibration_trajectories", len(used))
     ctx.count("sp_vla/v_min", cal["v_min"])
     ctx.count("sp_vla/v_max", cal["v_max"])
-    (ctx.out / "sp_vla_calibration.json").write_text(json.dumps(cal, indent=1, sort_keys=True) + "\n")
+    ctx.output("sp_vla_calibration.json").write_text(json.dumps(cal, indent=1, sort_keys=True) + "\n")
     return cal
 
 
@@ -127,32 +127,30 @@ def run(ctx):
     for r in results:
         if "mcap" in r:
             row = r["row"]
-            path = ctx.out / "recordings" / row["condition"] / f"{row['init_id'].replace('/', '_')}.mcap"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(r["mcap"])
+            ctx.output(f"recordings/{row['condition']}/{row['init_id'].replace('/', '_')}.mcap").write_bytes(r["mcap"])
     summary, compare, latency = summarize(rows), all_comparisons(rows), latency_table(rows)
     longer = longer_chunk_table(rows) if any(r["family"] == "longer_chunk" for r in rows) else []
-    EPISODES.write(ctx.out / "episodes.csv", rows, extra=EPISODES_EXTRA)
+    EPISODES.write(ctx.output("episodes.csv"), rows, extra=EPISODES_EXTRA)
     # wall clock (VLA round trips, simulation, rendering): volatile
-    TIMING.write(ctx.out / "timing.csv", [r["timing"] for r in results])
-    TIME_BREAKDOWN.write(ctx.out / "time_breakdown.csv",
+    TIMING.write(ctx.output("timing.csv"), [r["timing"] for r in results])
+    TIME_BREAKDOWN.write(ctx.output("time_breakdown.csv"),
                          time_breakdown([dict(r["timing"], family=r["row"]["family"]) for r in results]))
     ctx.mark_volatile("timing.csv")
     ctx.mark_volatile("time_breakdown.csv")
-    SUMMARY.write(ctx.out / "summary.csv", summary)
+    SUMMARY.write(ctx.output("summary.csv"), summary)
     bench = get_benchmark(p["benchmark"]["name"])
     suite_of = {t: bench.task(t).suite for t in sorted({r["task"] for r in rows})}
-    SUMMARY.write(ctx.out / "summary_suites.csv", summarize_suites(rows, suite_of))
-    (ctx.out / "benchmark.json").write_text(json.dumps({   # what the report labels this chain with
+    SUMMARY.write(ctx.output("summary_suites.csv"), summarize_suites(rows, suite_of))
+    ctx.output("benchmark.json").write_text(json.dumps({   # what the report labels this chain with
         "name": p["benchmark"]["name"], "suite": p["benchmark"]["suite"], "suite_of": suite_of,
         "eval_placement": p["initial_states"]["eval_placement"], "policy": p["collect"]["policy"],
         "disturbances": disturbances(p) is not None, "members": info.members,
         "chunk_length": p["benchmark"]["chunk_length"], "base": base_summary(ctx),
         "ulap_parameters": ulap_parameters(ctx.input("train").file("members/0/member.json"))},
         indent=1, sort_keys=True) + "\n")
-    COMPARE.write(ctx.out / "compare.csv", compare)
-    LATENCY.write(ctx.out / "latency.csv", latency)
-    LONGER_CHUNK.write(ctx.out / "longer_chunk.csv", longer)
+    COMPARE.write(ctx.output("compare.csv"), compare)
+    LATENCY.write(ctx.output("latency.csv"), latency)
+    LONGER_CHUNK.write(ctx.output("longer_chunk.csv"), longer)
 
     risks = {(r["condition"], r["task"], r["init_id"]): [float(x) for x in r["risks"].split()]
              for r in rows if r["family"] in CREDIT_FAMILIES}

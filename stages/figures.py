@@ -19,7 +19,7 @@ from ulap.report.figures import (
 def run(ctx):
     ev, costs = ctx.input("evaluate"), ctx.input("costs")
     summary = SUMMARY.read(ev.file("summary.csv"))
-    out = ctx.out / "figures"
+    out = ctx.output_dir("figures")
     made = {}
     if any(not r["family"].startswith("latency") for r in summary):   # no grid: manifests/latency.toml
         made["frontier"] = build_frontier(summary, out, name="frontier")
@@ -48,7 +48,7 @@ def run(ctx):
     if replay:
         made["replay"] = build_replay(replay, out)
     index = {name: sorted(p.relative_to(ctx.out).as_posix() for p in paths) for name, paths in made.items()}
-    (ctx.out / "figures.json").write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
+    ctx.output("figures.json").write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
     ctx.count("figures", len(index))
     for name, files in index.items():
         ctx.require(f"{name} has png+svg+spec", {f.rsplit(".", 1)[-1] for f in files} >= {"png", "svg", "json"},

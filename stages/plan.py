@@ -15,8 +15,8 @@ from ulap.io.tables import PLAN, SUMMARY
 def run(ctx):
     p = ctx.params["plan"]
     if not p["robots"]:
-        (ctx.out / "plan.txt").write_text("no example fleet configured ([plan] robots is empty)\n")
-        PLAN.write(ctx.out / "plan.csv", [])
+        ctx.output("plan.txt").write_text("no example fleet configured ([plan] robots is empty)\n")
+        PLAN.write(ctx.output("plan.csv"), [])
         return
     rows = SUMMARY.read(ctx.input("evaluate").file("summary.csv"))
     options = grid_options([r for r in rows if r["task"] in p["robots"]], families=p["families"])
@@ -26,13 +26,13 @@ def run(ctx):
     plan = plan_fleet(options, p["robots"], p["capacity"], p["decision_rate"])
     floor = min_capacity_for_retention(options, p["robots"], p["decision_rate"], p["retention"])
     text = format_plan(plan, p["decision_rate"], floor, p["retention"])
-    (ctx.out / "plan.txt").write_text(text + "\n")
+    ctx.output("plan.txt").write_text(text + "\n")
     out = []
     for task, weights in plan.weights.items():
         for cond, w in sorted(weights.items()):
             out.append({"task": task, "robots": plan.robots[task], "condition": cond, "weight": w,
                         "task_success": plan.success[task], "task_calls_per_s": plan.load[task]})
-    PLAN.write(ctx.out / "plan.csv", out)
+    PLAN.write(ctx.output("plan.csv"), out)
     total = sum(plan.load.values())
     ctx.require("plan within capacity", total <= p["capacity"] + 1e-6, f"load {total} > capacity {p['capacity']}")
     for task, weights in plan.weights.items():

@@ -23,8 +23,8 @@ def run(ctx):
     info = TrainInfo.read(train.path)
     if all(t in ctx.params["benchmark"]["exec_horizon"] for t in info.tasks):   # e.g. manifests/latency.toml
         # no task decides every H steps: nothing to replay against the fixed schedule
-        REPLAY.write(ctx.out / "replay.csv", [])
-        REPLAY_DETAILS.write(ctx.out / "replay_details.csv", [])
+        REPLAY.write(ctx.output("replay.csv"), [])
+        REPLAY_DETAILS.write(ctx.output("replay_details.csv"), [])
         ctx.count("test_trajectories", 0)
         return
     member = load_member(train.path / "members" / "0")
@@ -54,8 +54,8 @@ def run(ctx):
     cdfs = fit_signal_cdfs(sets["val"])
     table, details = replay_compare(sets["test"], cdfs, member.stats.action_mean, member.stats.action_std,
                                     fractions=p["fractions"], oracle=p["oracle"])
-    REPLAY.write(ctx.out / "replay.csv", table)
-    REPLAY_DETAILS.write(ctx.out / "replay_details.csv", details)
+    REPLAY.write(ctx.output("replay.csv"), table)
+    REPLAY_DETAILS.write(ctx.output("replay_details.csv"), details)
     # each signal's mean row is the equal-weight mean over tasks and fractions of the detail rows
     for name in {r["signal"] for r in table}:
         vals = [d["rmse_reduction_pct"] for d in details if d["signal"] == name and not math.isnan(d["rmse_reduction_pct"])]

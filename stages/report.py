@@ -54,7 +54,7 @@ def run(ctx):
     latency = {c.name: LATENCY.read(ctx.instances("evaluate")[c.name].file("latency.csv")) for c in chains}
     keys = [ctx.instances("evaluate")[c.name].content_id for c in chains]
     summaries = {c.label: SUMMARY.read(ctx.instances("evaluate")[c.name].file("summary.csv")) for c in chains}
-    paths = build_benchmarks_frontier(summaries, ctx.out / "figures")
+    paths = build_benchmarks_frontier(summaries, ctx.output_dir("figures"))
     figure = [{"caption": "Success rate vs VLA-call reduction per benchmark chain (all tasks pooled); star and "
                           "dashed line: VLA-only; green/amber: >= 95 % / 90-95 % retention.",
                "png": str(p), "svg": str(p.with_suffix(".svg")), "source_keys": keys}
@@ -65,8 +65,8 @@ def run(ctx):
                           label=c.label if len(chains) > 1 else "", prefix=c.prefix, claims=False)
     parts.append(claims_section(_Inputs(ctx, "")))
     render_report(ctx.params["report"]["title"], parts, ctx.out)
-    shutil.copyfile(ctx.input("claims").file("claims.md"), ctx.out / "claims.md")
-    md = (ctx.out / "report.md").read_text()
+    shutil.copyfile(ctx.input("claims").file("claims.md"), ctx.output("claims.md"))
+    md = ctx.output("report.md").read_text()
     problems = verify_overview(md, chains)
     for c in chains:
         problems += verify(md, c.episodes, prefix=c.prefix, suite_of=c.bench["suite_of"])

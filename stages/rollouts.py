@@ -23,9 +23,7 @@ def write_episodes(ctx, results, folder: str) -> tuple[list[dict], list[dict]]:
     for res in results:
         row = dict(res["row"])
         row["file"] = f"{folder}/{row['task']}/{row['index']:04d}.mcap"
-        path = ctx.out / row["file"]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(res["mcap"])
+        ctx.output(row["file"]).write_bytes(res["mcap"])
         rows.append(row)
         records.append(dict(res["record"], state=[float(x) for x in res["record"]["state"]]))
     return rows, records

@@ -31,7 +31,7 @@ def run(ctx):
     curves = []
     for k, res in enumerate(results):
         m = res["member"]
-        save_member(ctx.out / "members" / str(k), m)
+        save_member(ctx.output(f"members/{k}"), m)
         ctx.mark_volatile(f"members/{k}/{TIMING_FILE}")
         curves += [dict(row, member=k) for row in m.curves]
         # normalization statistics come from the member's own training partition only (App. B)
@@ -45,14 +45,14 @@ def run(ctx):
         ctx.count(f"member{k}/selected_epoch", m.selected_epoch)
         ctx.count(f"member{k}/val_macro_rmse", best["val_macro_rmse"] if math.isfinite(best["val_macro_rmse"]) else None)
     cols = ["member", "epoch", "train_loss", "val_loss", "val_macro_rmse", "lr"]
-    write_csv(ctx.out / "curves.csv", cols, [{c: r[c] for c in cols} for r in curves])
+    write_csv(ctx.output("curves.csv"), cols, [{c: r[c] for c in cols} for r in curves])
 
     # App. D embedding risk: member 0's training embeddings per task, CDF calibrated on validation
     risk, k_nn = fit_risk_bank(results[0]["member"], ex, parts[0], tasks)
     if risk is not None:
         arrays, meta = risk.to_arrays()
-        save_file(arrays, str(ctx.out / "risk.safetensors"))
-        (ctx.out / "risk.json").write_text(json.dumps(meta, sort_keys=True) + "\n")
+        save_file(arrays, str(ctx.output("risk.safetensors")))
+        ctx.output("risk.json").write_text(json.dumps(meta, sort_keys=True) + "\n")
     info = TrainInfo(tasks=tasks, members=tp["members"], encoder=enc["encoder"], grid=enc["grid"],
                      encoder_kwargs={"source": enc["theia_path"]} if enc["encoder"] == "theia-tiny" and enc["theia_path"] else {},
                      horizon=horizon, examples=len(ex), risk_k=k_nn, partitions=[p.to_dict() for p in parts],

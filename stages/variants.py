@@ -30,16 +30,16 @@ def run(ctx):
         ctx.require(f"{variant}: compared on the base's initial states", bool(rows),
                     f"variant {variant} shares no fixed-fraction condition with the base")
     cliff = cliffs(episodes, ctx.variant_overrides)
-    VARIANTS.write(ctx.out / "variants.csv", frontier)
-    FINDINGS.write(ctx.out / "variants_findings.csv", findings)
-    CLIFF.write(ctx.out / "variants_cliff.csv", cliff)
+    VARIANTS.write(ctx.output("variants.csv"), frontier)
+    FINDINGS.write(ctx.output("variants_findings.csv"), findings)
+    CLIFF.write(ctx.output("variants_cliff.csv"), cliff)
     keys = {v: a.content_id for v, a in instances.items()}
     overrides = {v: ctx.variant_overrides.get(v, {}) for v in instances if v}
-    figures = topic_figures(frontier, episodes[""], overrides, keys, ctx.out / "figures")
+    figures = topic_figures(frontier, episodes[""], overrides, keys, ctx.output_dir("figures"))
     ctx.count("figures", len(figures))
     render_report(ctx.params["report"]["title"] + ": variants",
                   sections(ctx.manifest.name, frontier, findings, keys, identical, figures, cliff), ctx.out)
-    md = (ctx.out / "report.md").read_text()
+    md = ctx.output("report.md").read_text()
     problems = verify(md, episodes)
     ctx.require("variant numbers recomputed from episodes", not problems, "; ".join(problems[:3]))
     ctx.count("variants", len(instances) - 1)

@@ -35,6 +35,6 @@ def test_engine_format_pinned_with_the_code_that_shapes_artifacts():
 
 
 def test_every_module_is_classified():
-    others = {"__init__.py", "cli.py", "errors.py", "explain.py", "locks.py", "maintenance.py", "progress.py"}
+    others = {"__init__.py", "cli.py", "errors.py", "explain.py", "locks.py", "maintenance.py", "memory.py", "progress.py"}
     assert {p.name for p in PIPELINE.glob("*.py")} == set(SHAPING) | others, \
         "new pipeline module: add it to SHAPING (if it can change keys or artifact bytes) or to the others"

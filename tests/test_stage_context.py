@@ -40,3 +40,12 @@ def test_no_stage_writes_an_inputs_key_into_its_outputs():
                  for n, line in enumerate(p.read_text().splitlines(), 1)
                  if re.search(r"\.(input|instances)\(.*\)\S*\.key\b|\ba\.key\[|_art\(.*\)\.key\b", line)]
     assert not offenders, offenders
+
+
+def test_every_stage_declares_its_outputs_and_writes_through_them():
+    from stages.app import build_app
+
+    assert [s.name for s in build_app().stages if not s.outputs] == []
+    literal = [f"{p.name}:{n}" for p in sorted((ROOT / "stages").glob("*.py"))
+               for n, line in enumerate(p.read_text().splitlines(), 1) if 'ctx.out / "' in line]
+    assert not literal, literal   # ctx.output("name") checks the name against the declaration
