@@ -14,7 +14,7 @@ from fractions import Fraction
 from ulap.analysis.stats import discordant_counts, mcnemar_exact
 from ulap.analysis.summary import PRIOR_METHODS, RETENTION_BAR
 from ulap.report.render import format_value, parse_markdown_tables
-from ulap.report.sections import table
+from ulap.report.tables import table
 from ulap.report.verify import recompute
 
 RETAIN = RETENTION_BAR

@@ -27,6 +27,7 @@ from ulap.io.tables import (
     SUMMARY,
 )
 from ulap.report.baselines_table import baseline_table
+from ulap.report.tables import table
 from ulap.training.artifact import TrainInfo
 
 UPSTREAM = ("collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures", "claims")
@@ -41,11 +42,6 @@ class ReportInputs(Protocol):
 FRONTIER = [("condition", "text"), ("task", "text"), ("episodes", "int"), ("successes", "int"),
             ("success_rate", "percent:1"), ("wilson_low", "percent:1"), ("wilson_high", "percent:1"),
             ("retention", "percent:1"), ("call_reduction", "percent:1"), ("mcnemar_p", "sci:2"), ("holm_p", "sci:2")]
-
-
-def table(table_id, caption, rows, spec, keys):
-    return {"id": table_id, "caption": caption, "columns": [c for c, _ in spec],
-            "rows": [[r.get(c, "") for c, _ in spec] for r in rows], "formats": dict(spec), "source_keys": keys}
 
 
 def fig(inp, name, caption, keys):

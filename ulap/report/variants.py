@@ -22,6 +22,7 @@ from ulap.control.schedulers import format_fraction
 from ulap.io.tables import Table
 from ulap.report.figures.variants import build_variants
 from ulap.report.render import format_value, parse_markdown_tables
+from ulap.report.tables import table
 
 FAMILIES = ("single", "ensemble")
 ALPHA = 0.05
@@ -291,11 +292,6 @@ def topic_figures(frontier: list[dict], base_rows: list[dict], overrides: Mappin
 
 
 # ---- the report --------------------------------------------------------------------------------
-def table(table_id, caption, rows, spec, keys):
-    return {"id": table_id, "caption": caption, "columns": [c for c, _ in spec],
-            "rows": [[r.get(c, "") for c, _ in spec] for r in rows], "formats": dict(spec), "source_keys": keys}
-
-
 def sections(manifest: str, frontier: list[dict], findings: list[dict], keys: dict[str, str],
              identical: dict[str, bool], figures: list[dict], cliff: list[dict] = ()) -> list[dict]:
     """render.render_report sections: the frontier comparison (one figure per ablation topic), the
