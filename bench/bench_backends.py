@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from ulap.io.observation import IMAGE, WRIST_IMAGE
 from ulap.policies.benchmark_teachers import make_teacher
-from ulap.sim.benchmark import get_benchmark
+from ulap.sim.registry import get_benchmark
 from ulap.sim.disturbances import Disturbances
 
 REPRESENTATIVE = {"robosuite": "lift", "metaworld": "pick-place-v3", "so101": "pick_place"}

@@ -33,7 +33,7 @@ def _median_ms(fn, n: int) -> float:
 
 
 def bench_render(task: str, n: int) -> list[dict]:
-    from ulap.sim.env import SimEnv
+    from ulap.sim.robosuite_env import SimEnv
     from ulap.sim.render import RenderSettings
     rows = []
     for size in (128, 224):
@@ -51,8 +51,8 @@ def bench_physics(task: str, n: int) -> list[dict]:
     import robosuite
     import robosuite.macros as macros
 
-    from ulap.sim.env import PhysicsSettings, SimEnv
-    from ulap.sim.tasks import get_task
+    from ulap.sim.robosuite_env import PhysicsSettings, SimEnv
+    from ulap.sim.robosuite_tasks import get_task
     rows = []
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.3, 0.3, (n, 7))
@@ -79,8 +79,8 @@ def _episode(item: tuple) -> tuple[float, bool, int]:
     """One recorded teacher episode (collect-like: 224², frames every 4 steps, MCAP encoding)."""
     from ulap.control.rollout import PolicyController, run_episode
     from ulap.io.episodes import episode_bytes
-    from ulap.policies.teachers import Teacher
-    from ulap.sim.env import SimEnv
+    from ulap.policies.robosuite_teacher import Teacher
+    from ulap.sim.robosuite_env import SimEnv
     task, seed, size = item
     t = time.perf_counter()
     env = _ENVS.get((task, size))

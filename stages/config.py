@@ -8,9 +8,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from pipeline import DataPath
 from ulap.baselines.conditions import check_baseline
 from ulap.control.schedulers import parse_fraction
-from ulap.sim.benchmark import benchmark_names, closest_error, get_benchmark
+from ulap.sim.benchmark import closest_error
+from ulap.sim.registry import benchmark_names, get_benchmark
 from ulap.sim.disturbances import Disturbances
-from ulap.sim.tasks import get_task
+from ulap.sim.robosuite_tasks import task_spec
 
 
 class Section(BaseModel):
@@ -19,7 +20,7 @@ class Section(BaseModel):
 
 
 def _known_task(name: str) -> str:
-    get_task(name)  # one-line ValueError with the closest match
+    task_spec(name)  # one-line ValueError with the closest match
     return name
 
 

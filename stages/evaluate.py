@@ -31,7 +31,7 @@ from ulap.io.tables import (
 )
 from ulap.jobs.evaluate import evaluate_episode, evaluation_items
 from ulap.predictor.model import ULAPConfig, config_parameters
-from ulap.sim.benchmark import get_benchmark
+from ulap.sim.registry import get_benchmark
 from ulap.training.artifact import TrainInfo
 
 from stages.inputs import base_policy

@@ -2,7 +2,7 @@
 learned base's teacher demonstrations are written alike: one MCAP per episode)."""
 from __future__ import annotations
 
-from ulap.sim.benchmark import get_benchmark
+from ulap.sim.registry import get_benchmark
 
 
 def episode_items(p: dict, *, policy: str, split: str, attempts: int) -> list[dict]:

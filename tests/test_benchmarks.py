@@ -8,13 +8,8 @@ import pytest
 
 from ulap.io.observation import IMAGE, PRIVILEGED, PROMPT, STATE, TASK, WRIST_IMAGE
 from ulap.policies.benchmark_teachers import make_teacher
-from ulap.sim.benchmark import (
-    BenchmarkEnv,
-    benchmark_names,
-    get_benchmark,
-    get_task,
-    project,
-)
+from ulap.sim.benchmark import BenchmarkEnv, project
+from ulap.sim.registry import benchmark_names, get_benchmark, get_task
 from ulap.sim.initial_states import audit_disjoint
 
 SIZE = 64
@@ -65,7 +60,7 @@ def test_metaworld_suites_cover_all_50_tasks():
 
 
 def test_robosuite_tasks_keep_their_specs():
-    from ulap.sim.tasks import TASKS
+    from ulap.sim.robosuite_tasks import TASKS
     rb = get_benchmark("robosuite")
     for tid, spec in TASKS.items():
         t = rb.task(tid)

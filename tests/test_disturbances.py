@@ -4,7 +4,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from ulap.sim.benchmark import get_benchmark
+from ulap.sim.registry import get_benchmark
 from ulap.sim.disturbances import DisturbanceRun, Disturbances
 
 SIZE = 64
@@ -44,7 +44,7 @@ def test_draws_depend_on_seed_and_salt_only():
 @pytest.mark.slow
 def test_off_leaves_robosuite_unchanged():
     """With disturbances off the adapter is SimEnv itself: same states as a bare SimEnv."""
-    from ulap.sim.env import SimEnv
+    from ulap.sim.robosuite_env import SimEnv
     env = get_benchmark("robosuite").make_env("lift", SIZE, disturbances=Disturbances())
     assert env.disturbances is None
     ours, events = _hash(env, 3)

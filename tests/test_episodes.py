@@ -200,8 +200,8 @@ def test_corrupt_and_missing_files(tmp_path):
 @pytest.mark.slow
 def test_real_episode_roundtrip(tmp_path):
     from ulap.control.rollout import PolicyController
-    from ulap.policies.teachers import Teacher
-    from ulap.sim.env import SimEnv
+    from ulap.policies.robosuite_teacher import Teacher
+    from ulap.sim.robosuite_env import SimEnv
     env = SimEnv("lift", 64)
     env.reset(1000)
     pol = Teacher(16)

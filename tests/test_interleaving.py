@@ -19,7 +19,7 @@ from ulap.control.interleaving import (
     run_condition,
     verdict,
 )
-from ulap.sim.benchmark import make_env
+from ulap.sim.registry import make_env
 from ulap.sim.disturbances import Disturbances
 from ulap.sim.initial_states import make_record
 

@@ -343,7 +343,7 @@ def test_closed_loop_through_proxy_equals_in_process(train_dir, executed):
     from ulap.control.rollout import PolicyController, run_episode
     from ulap.jobs.collect import env_for
     from ulap.jobs.evaluate import evaluate_episode
-    from ulap.policies.teachers import Teacher
+    from ulap.policies.robosuite_teacher import Teacher
     from ulap.sim.initial_states import make_initial_states
 
     rec = make_initial_states("lift", "eval", 1, 5)[0]

@@ -367,8 +367,8 @@ def test_cli_bad_policy_is_one_line_error(capsys):
 @pytest.mark.slow
 def test_remote_teacher_closed_loop_matches_in_process():
     from ulap.control.rollout import PolicyController, run_episode
-    from ulap.policies.teachers import Teacher
-    from ulap.sim.env import SimEnv
+    from ulap.policies.robosuite_teacher import Teacher
+    from ulap.sim.robosuite_env import SimEnv
 
     env = SimEnv("lift")
 

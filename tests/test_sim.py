@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ulap.io.observation import IMAGE, PRIVILEGED, PROMPT, STATE, TASK, WRIST_IMAGE
-from ulap.sim.env import PhysicsSettings, SimEnv
+from ulap.sim.robosuite_env import PhysicsSettings, SimEnv
 from ulap.sim.initial_states import (
     audit_disjoint,
     derive_seed,
@@ -18,7 +18,7 @@ from ulap.sim.initial_states import (
     select,
 )
 from ulap.sim.render import RenderSettings
-from ulap.sim.tasks import get_task, task_ids
+from ulap.sim.robosuite_tasks import task_spec, task_ids
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = 64
@@ -37,7 +37,7 @@ def _actions(n=30, seed=0):
 
 def test_task_registry_and_unknown_task():
     assert {"lift", "stack", "pick_place_can", "lift_moving"} <= set(task_ids())
-    assert get_task("lift_moving").disturbance is not None
+    assert task_spec("lift_moving").disturbance is not None
     with pytest.raises(ValueError, match=r"unknown task 'lfit' \(did you mean 'lift'\?\); valid tasks: .*stack"):
         SimEnv("lfit")
 
@@ -57,7 +57,7 @@ def test_observation_contract(lift):
     obs = lift.reset(3)
     assert IMAGE not in obs and WRIST_IMAGE not in obs  # rendering only when asked
     obs = lift.observe(images=True)
-    assert obs[TASK] == "lift" and obs[PROMPT] == get_task("lift").instruction
+    assert obs[TASK] == "lift" and obs[PROMPT] == task_spec("lift").instruction
     assert obs[STATE].shape == (8,) and obs[STATE].dtype == np.float32
     np.testing.assert_allclose(obs[STATE][:3], obs[PRIVILEGED]["eef_pos"], atol=1e-6)
     assert abs(np.linalg.norm(obs[STATE][3:6]) - np.pi) < 0.3  # gripper points down: ~180 deg rotation
@@ -134,7 +134,7 @@ def test_reset_depends_on_seed_only(lift):
 _CHILD = """
 import hashlib, sys, numpy as np
 sys.path.insert(0, {repo!r})
-from ulap.sim.env import SimEnv
+from ulap.sim.robosuite_env import SimEnv
 env = SimEnv("stack", 64); env.reset(9)
 h = hashlib.sha256(env.get_state().tobytes())
 for a in np.random.default_rng(1).uniform(-1, 1, (20, 7)):

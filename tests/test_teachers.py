@@ -5,8 +5,8 @@ import pytest
 from ulap.control.rollout import PolicyController, run_episode
 from ulap.policies.base import Policy
 from ulap.policies.registry import make_policy, policy_names
-from ulap.policies.teachers import Teacher
-from ulap.sim.env import SimEnv
+from ulap.policies.robosuite_teacher import Teacher
+from ulap.sim.robosuite_env import SimEnv
 
 SIZE = 64
 

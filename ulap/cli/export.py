@@ -14,7 +14,7 @@ from ulap.cli.common import ToolParser, run_tool
 from ulap.io.episodes import read_episode
 from ulap.io.lerobot import ExportEpisode, find_ffmpeg, write_dataset
 from ulap.io.tables import COLLECT_EPISODES
-from ulap.sim.tasks import get_task
+from ulap.sim.robosuite_tasks import task_spec
 
 
 def artifact_stage(artifact: Path) -> str:
@@ -38,7 +38,7 @@ def artifact_stage(artifact: Path) -> str:
 
 
 def _instruction(meta: dict) -> str:
-    return meta.get("instruction") or get_task(meta["task"]).instruction
+    return meta.get("instruction") or task_spec(meta["task"]).instruction
 
 
 def collect_episodes(artifact: Path) -> list[ExportEpisode]:

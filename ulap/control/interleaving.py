@@ -23,7 +23,8 @@ import numpy as np
 from ulap.control.rollout import run_episode
 from ulap.control.schedulers import LOCAL, VLA, fixed_schedule, format_fraction, parse_fraction
 from ulap.policies.benchmark_teachers import make_teacher
-from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv, make_env
+from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv
+from ulap.sim.registry import make_env
 from ulap.sim.disturbances import Disturbances
 from ulap.sim.initial_states import derive_seed
 
@@ -127,7 +128,7 @@ def nudged_teacher_check(benchmark: str, task: str, seeds: Sequence[int], chunk_
                          teacher_factory: Callable = make_teacher) -> InterleavingCheck:
     """VLA-only and each rho of `rhos` with the nudged teacher on the local decisions, one episode per
     initial-state seed (seeds as make_record derives them; `record_seeds` gives a set's). The env is
-    ulap.sim.benchmark.make_env(benchmark, task, camera_size, disturbances=...) unless `env` is given
+    ulap.sim.registry.make_env(benchmark, task, camera_size, disturbances=...) unless `env` is given
     (then it must be that benchmark's task). `disturbances`: None, a Disturbances or its manifest
     mapping. `teacher_factory(env, H)` builds each teacher (default the benchmark's make_teacher)."""
     exec_horizon = int(chunk_length if exec_horizon is None else exec_horizon)

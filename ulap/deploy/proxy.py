@@ -59,7 +59,7 @@ from ulap.policies.base import PolicyMetadata, check_chunk
 from ulap.remote.client import InfrastructureError, RemotePolicy, RemotePolicyError
 from ulap.remote.groot import GrootPolicy, parse_groot_spec, served_groot_url
 from ulap.remote.server import DEFAULT_MAX_REQUEST_BYTES, PolicyServer, one_line
-from ulap.sim.tasks import TASKS
+from ulap.sim.robosuite_tasks import TASKS
 from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
 log = logging.getLogger("ulap.deploy.proxy")

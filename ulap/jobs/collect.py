@@ -4,7 +4,7 @@ Items carry only identity and settings (benchmark, task, split, placement, index
 disturbances), so the result does not depend on which worker runs it or in what order.
 
 Benchmarks (ulap/sim/benchmark.py): an item's `benchmark` (default "robosuite") picks the
-simulator. robosuite runs ulap.sim.env.SimEnv exactly as the robosuite-only pipeline did (its
+simulator. robosuite runs ulap.sim.robosuite_env.SimEnv exactly as the robosuite-only pipeline did (its
 episodes and records are byte-identical); every other backend, and robosuite with seeded
 disturbances, runs the backend's BenchmarkEnv. The in-process `teacher` is the benchmark's chunked
 privileged teacher bound to the env (ulap/policies/benchmark_teachers.py make_teacher; robosuite:
@@ -26,9 +26,10 @@ from ulap.policies.registry import make_policy
 from ulap.remote.client import InfrastructureError, RemotePolicy
 from ulap.remote.groot import build_groot_policy
 from ulap.remote.server import PolicyServer
-from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv, make_env
+from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv
+from ulap.sim.registry import make_env
 from ulap.sim.disturbances import Disturbances
-from ulap.sim.env import SimEnv
+from ulap.sim.robosuite_env import SimEnv
 from ulap.sim.initial_states import make_record
 
 INFRA_RETRIES = 3  # the paper counts only valid trials after infrastructure failures (§4, App. real robot)
@@ -45,7 +46,7 @@ def disturbances_of(spec) -> Disturbances | None:
 def env_for(benchmark: str, task: str, camera_size: int, disturbances=None) -> SimEnv | BenchmarkEnv:
     """One env per (benchmark, task, camera size, disturbances) per process: GL contexts are never
     freed mid-run. robosuite without disturbances is SimEnv (the robosuite-only path, unchanged);
-    anything else is ulap.sim.benchmark.make_env."""
+    anything else is ulap.sim.registry.make_env."""
     dist = disturbances_of(disturbances)
     key = (benchmark, task, int(camera_size), dist)   # Disturbances is a frozen (hashable) dataclass
     if benchmark == ROBOSUITE and dist is None:

@@ -21,7 +21,7 @@ from PIL import Image
 from ulap.io.episodes import episode_bytes, image_format_of
 from ulap.io.lerobot import DatasetError, FeatureMap, LeRobotDataset
 from ulap.io.observation import IMAGE, WRIST_IMAGE
-from ulap.sim.tasks import get_task
+from ulap.sim.robosuite_tasks import task_spec
 
 SPLIT = "lerobot"   # split name of episodes imported from another dataset
 
@@ -37,7 +37,7 @@ def _task_of(ds_ep_task: str, ulap: dict, forced: str | None, tasks: list[str], 
     if ulap.get("task"):
         return str(ulap["task"])
     for t in tasks:
-        if ds_ep_task in (t, get_task(t).instruction):
+        if ds_ep_task in (t, task_spec(t).instruction):
             return t
     raise DatasetError(f"{where}: task {ds_ep_task!r} names no task of benchmark.tasks {tasks} (by id or "
                        f"instruction); set collect.lerobot.task")
@@ -113,7 +113,7 @@ def _result(ep, task: str, bench: dict, image_format: str, ds) -> dict:
     if not own:
         meta = {"task": task, "split": SPLIT, "init_id": init_id, "seed": seed,
                 "policy": f"lerobot:{ds.root.name}", "chunk_length": H, "exec_horizon": exec_h,
-                "stride": int(bench["stride"]), "instruction": ep.task_text or get_task(task).instruction,
+                "stride": int(bench["stride"]), "instruction": ep.task_text or task_spec(task).instruction,
                 "camera_size": int(bench["camera_size"]), "success": True, "steps": ep.length, "decisions": 0,
                 "schedule": "", "vla_calls": 0, "local_calls": 0, "control_freq": ds.fps,
                 "lerobot_episode_index": ep.index}

@@ -27,7 +27,8 @@ from ulap.learned.policy import LearnedBasePolicy
 from ulap.learned.train import BaseCheckpoint, load_base
 from ulap.predictor.encoders import make_encoder
 from ulap.predictor.local_path import OnnxEncoder
-from ulap.sim.benchmark import ActionLayout, get_benchmark
+from ulap.sim.benchmark import ActionLayout
+from ulap.sim.registry import get_benchmark
 
 ENCODER_BATCH = 8          # the encode stage's fixed batch (ulap/jobs/encode.py)
 LAYOUT_CAMERA = 64         # smallest camera side an env accepts; only its action layout is read

@@ -2,7 +2,7 @@
 
 A teacher plays the VLA (paper §3): each `act` returns the next H actions planned from the env's
 current privileged state, executed open loop. One Policy per env, `make_teacher(env, H)`:
-- robosuite: ulap.policies.teachers.Teacher (plans on a model of the arm, re-infers its stage
+- robosuite: ulap.policies.robosuite_teacher.Teacher (plans on a model of the arm, re-infers its stage
   from the privileged observation at every call);
 - MetaWorld: the task's reactive scripted expert (metaworld.policies.ENV_POLICY_MAP) rolled H
   steps forward on an exact snapshot of the env, which is then restored (measured: 196/200 over
@@ -26,7 +26,7 @@ import numpy as np
 
 from ulap.io.observation import PRIVILEGED
 from ulap.policies.base import PolicyMetadata, check_chunk
-from ulap.policies.teachers import Teacher
+from ulap.policies.robosuite_teacher import Teacher
 from ulap.sim.benchmark import BenchmarkEnv, closest_error
 
 

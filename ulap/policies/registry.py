@@ -7,7 +7,7 @@ import difflib
 from typing import Callable
 
 from ulap.policies.base import Policy
-from ulap.policies.teachers import Teacher
+from ulap.policies.robosuite_teacher import Teacher
 
 
 def _teacher(**kwargs) -> Policy:

@@ -1,4 +1,4 @@
-"""The benchmark interface the rest of the code depends on, and its registry.
+"""The benchmark interface the rest of the code depends on (the backends: ulap/sim/registry.py).
 
 A benchmark (robosuite, MetaWorld, SO-101) names tasks grouped into suites; each task builds a
 `BenchmarkEnv`: a MuJoCo scene with a deterministic `reset(seed)`, a `step(action)` in the
@@ -11,19 +11,18 @@ not the other way round). Seeded disturbances (ulap/sim/disturbances.py) act thr
 object hooks, so every backend gets them the same way, in training rollouts as in evaluation.
 
     from ulap.policies.benchmark_teachers import make_teacher
+    from ulap.sim.registry import get_benchmark
     env = get_benchmark("metaworld").make_env("pick-place-v3", camera_size=224)
     obs = env.reset(seed=7)
     teacher = make_teacher(env, chunk_length=16)
     teacher.reset(env.task.id, 7)
     chunk = teacher.act(env.observe(images=False))   # float32 [16, env.action.dim]
 
-Backends are imported lazily, so `get_benchmark("robosuite")` does not import MetaWorld.
 """
 from __future__ import annotations
 
 import abc
 import difflib
-import importlib
 import os
 from dataclasses import dataclass, field
 
@@ -354,39 +353,6 @@ class Benchmark(abc.ABC):
                  render: RenderSettings | None = None) -> BenchmarkEnv:
         info = self.task(task)
         return self._make_env(info, check_size(camera_size), disturbances, render)
-
-
-# name -> (loader of the backend module, class); imported on first use. The module names are
-# literals so that the pipeline's code hash follows them (pipeline/codehash.py refuses computed ones)
-_BACKENDS = {
-    "robosuite": (lambda: importlib.import_module("ulap.sim.robosuite_backend"), "RobosuiteBenchmark"),
-    "metaworld": (lambda: importlib.import_module("ulap.sim.metaworld_env"), "MetaWorldBenchmark"),
-    "so101": (lambda: importlib.import_module("ulap.sim.so101_env"), "SO101Benchmark"),
-}
-_LOADED: dict[str, Benchmark] = {}
-
-
-def benchmark_names() -> list[str]:
-    return sorted(_BACKENDS)
-
-
-def get_benchmark(name: str) -> Benchmark:
-    """The benchmark of that name; an unknown name is a one-line ValueError with the closest match."""
-    if name not in _BACKENDS:
-        raise closest_error("benchmark", name, _BACKENDS)
-    if name not in _LOADED:
-        load, cls = _BACKENDS[name]
-        _LOADED[name] = getattr(load(), cls)()
-    return _LOADED[name]
-
-
-def get_task(benchmark: str, task: str) -> TaskInfo:
-    """A task's description; unknown benchmark or task names give one-line closest-match errors."""
-    return get_benchmark(benchmark).task(task)
-
-
-def make_env(benchmark: str, task: str, camera_size: int = 224, **kwargs) -> BenchmarkEnv:
-    return get_benchmark(benchmark).make_env(task, camera_size, **kwargs)
 
 
 STATE_KIND = mujoco.mjtState.mjSTATE_INTEGRATION

@@ -20,10 +20,11 @@ import re
 
 import numpy as np
 
-from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv, benchmark_names, closest_error, get_benchmark
-from ulap.sim.benchmark import make_env as make_benchmark_env
-from ulap.sim.env import PhysicsSettings, SimEnv
-from ulap.sim.tasks import get_task
+from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv, closest_error
+from ulap.sim.registry import benchmark_names, get_benchmark
+from ulap.sim.registry import make_env as make_benchmark_env
+from ulap.sim.robosuite_env import PhysicsSettings, SimEnv
+from ulap.sim.robosuite_tasks import task_spec
 
 ROBOSUITE = "robosuite"
 _SPLIT = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -56,7 +57,7 @@ def record_placement(record: dict) -> str:
 
 def _check(benchmark: str, task: str, split, count, base_seed, placement: str = DEFAULT_PLACEMENT) -> None:
     if benchmark == ROBOSUITE:
-        get_task(task)
+        task_spec(task)
     else:
         get_benchmark(benchmark).task(task)
     places = get_benchmark(benchmark).placements

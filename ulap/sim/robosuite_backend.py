@@ -1,10 +1,10 @@
-"""robosuite 1.5 (Panda) behind the benchmark interface: an adapter over ulap.sim.env.SimEnv,
+"""robosuite 1.5 (Panda) behind the benchmark interface: an adapter over ulap.sim.robosuite_env.SimEnv,
 whose behaviour and outputs it leaves unchanged (with disturbances off, reset/step/observe/render
-are SimEnv's own calls). Its teacher is ulap.policies.teachers.Teacher, which re-plans from the
+are SimEnv's own calls). Its teacher is ulap.policies.robosuite_teacher.Teacher, which re-plans from the
 privileged state and needs no snapshot (ulap/policies/benchmark_teachers.py wraps it).
 
 Suites: `static` (lift, stack, pick_place_can) and `dynamic` (lift_moving, the drifting-cube
-variant of paper §4.5, whose drift is SimEnv's own, ulap/sim/disturbance.py). The audit vector of
+variant of paper §4.5, whose drift is SimEnv's own, ulap/sim/disturbances.py). The audit vector of
 an initial state is the flattened MuJoCo state right after reset, as in ulap/sim/initial_states.py
 (computed by a reset: robosuite places objects inside its reset).
 """
@@ -22,15 +22,15 @@ from ulap.sim.benchmark import (
     TaskInfo,
 )
 from ulap.sim.disturbances import Disturbances
-from ulap.sim.env import ACTION, CAMERAS, STATE_DIM, PhysicsSettings, SimEnv
+from ulap.sim.robosuite_env import ACTION, CAMERAS, STATE_DIM, PhysicsSettings, SimEnv
 from ulap.sim.render import RenderSettings
-from ulap.sim.tasks import TASKS
+from ulap.sim.robosuite_tasks import TASKS
 
 SUITES: dict[str, tuple[str, ...]] = {
     "static": ("lift", "stack", "pick_place_can"),
     "dynamic": ("lift_moving",),
 }
-# the 7-D OSC_POSE delta layout is SimEnv's own (ulap/sim/env.py ACTION)
+# the 7-D OSC_POSE delta layout is SimEnv's own (ulap/sim/robosuite_env.py ACTION)
 
 
 class RobosuiteBenchmark(Benchmark):
@@ -43,7 +43,7 @@ class RobosuiteBenchmark(Benchmark):
                 spec = TASKS[t]
                 self._info[t] = TaskInfo("robosuite", t, suite, i, spec.instruction, spec.max_steps)
         missing = set(TASKS) - set(self._info)
-        if missing:  # a task added to ulap/sim/tasks.py needs a suite here
+        if missing:  # a task added to ulap/sim/robosuite_tasks.py needs a suite here
             raise RuntimeError(f"robosuite benchmark: tasks without a suite: {', '.join(sorted(missing))}")
 
     def suites(self) -> dict[str, tuple[str, ...]]:

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from ulap.io.observation import PRIVILEGED
 from ulap.policies.base import PolicyMetadata, check_chunk
-from ulap.sim.tasks import get_task
+from ulap.sim.robosuite_tasks import task_spec
 
 # Measured (timestep 0.005 and 0.002, 20 Hz, robosuite default OSC kp 150): an action u moves the
 # eef by ~0.25 of the commanded offset (output_max 0.05 m, 0.5 rad) per step at steady state.
@@ -86,7 +86,7 @@ class Teacher:
         self.params: Params | None = None
 
     def reset(self, task: str, seed: int) -> None:
-        self.task = get_task(task).id
+        self.task = task_spec(task).id
         if self.task not in LIFT_TASKS + ("stack", "pick_place_can"):
             raise ValueError(f"teacher: no scripted expert for task {self.task!r}")
         rng = np.random.default_rng([int(seed) % 2**63, zlib.crc32(self.task.encode())])

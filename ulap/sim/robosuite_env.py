@@ -35,9 +35,9 @@ logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
 
 from ulap.io.observation import IMAGE, PRIVILEGED, PROMPT, STATE, TASK, WRIST_IMAGE  # noqa: E402
 from ulap.sim.benchmark import ActionLayout  # noqa: E402
-from ulap.sim.disturbance import Drift  # noqa: E402
+from ulap.sim.disturbances import Drift  # noqa: E402
 from ulap.sim.render import CameraRenderer, RenderSettings, check_size  # noqa: E402
-from ulap.sim.tasks import TaskSpec, get_task  # noqa: E402
+from ulap.sim.robosuite_tasks import TaskSpec, task_spec  # noqa: E402
 
 CAMERAS = {IMAGE: "agentview", WRIST_IMAGE: "robot0_eye_in_hand"}
 # OSC_POSE delta: 7-D, output_max 0.05 m / 0.5 rad per unit (robosuite default controller config)
@@ -81,7 +81,7 @@ class SimEnv:
 
     def __init__(self, task: str, camera_size: int = 224, *, physics: PhysicsSettings = PhysicsSettings(),
                  render: RenderSettings = RenderSettings.fast(), scene_seed: int | None = None):
-        self.spec: TaskSpec = get_task(task)
+        self.spec: TaskSpec = task_spec(task)
         self.camera_size = check_size(camera_size)
         self.physics = physics
         self.render_settings = render

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class Disturbance:
-    """The dynamic variant's object drift (see ulap/sim/disturbance.py): the object slides at
+    """The dynamic variant's object drift (see ulap/sim/disturbances.py): the object slides at
     `speed` m/s while it rests on the table untouched by the gripper; its heading turns by up to
     `max_turn_rad` every `turn_every` control steps and reflects `bounds` m from the table centre."""
     speed: float = 0.05
@@ -53,7 +53,7 @@ def task_ids() -> list[str]:
     return sorted(TASKS)
 
 
-def get_task(task: str) -> TaskSpec:
+def task_spec(task: str) -> TaskSpec:
     """The task's spec; an unknown id gives a one-line ValueError with the closest match."""
     if task in TASKS:
         return TASKS[task]
