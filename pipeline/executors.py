@@ -25,7 +25,7 @@ from pipeline.errors import PipelineError
 from pipeline.progress import Progress
 
 EXECUTORS = ("local", "ray")
-RECYCLE_MB = 1000.0   # a local worker above this at a stage boundary is replaced (1 s to start one)
+RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
 
 
 def default_workers() -> int:

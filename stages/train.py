@@ -8,7 +8,7 @@ import math
 from safetensors.numpy import save_file
 
 from ulap.io.tables import FEATURES, write_csv
-from ulap.jobs.train import examples_for, fit_risk_bank, train_job
+from ulap.jobs.train import examples_for, train_job
 from ulap.training.artifact import TrainInfo
 from ulap.training.checkpoint import TIMING_FILE, save_member, selected_row
 from ulap.training.dataset import compute_stats, member_partitions
@@ -26,7 +26,9 @@ def run(ctx):
     ex = examples_for(job)
     episode_tasks = {eid: t for eid, t in zip(ex.episode_ids, ex.episode_tasks)}
     parts = member_partitions(episode_tasks, tp["split_seed"], list(range(tp["members"])))
-    jobs = [dict(job, member=k, partition=p.to_dict(), seed=tp["seed"] + k) for k, p in enumerate(parts)]
+    # member 0 also fits the App. D embedding-risk bank (its training embeddings per task, CDF calibrated
+    # on validation), in its worker
+    jobs = [dict(job, member=k, partition=p.to_dict(), seed=tp["seed"] + k, risk_bank=k == 0) for k, p in enumerate(parts)]
     results = ctx.map(train_job, jobs, desc="members")
     curves = []
     for k, res in enumerate(results):
@@ -47,10 +49,9 @@ def run(ctx):
     cols = ["member", "epoch", "train_loss", "val_loss", "val_macro_rmse", "lr"]
     write_csv(ctx.output("curves.csv"), cols, [{c: r[c] for c in cols} for r in curves])
 
-    # App. D embedding risk: member 0's training embeddings per task, CDF calibrated on validation
-    risk, k_nn = fit_risk_bank(results[0]["member"], ex, parts[0], tasks)
+    risk, k_nn = results[0]["risk"]
     if risk is not None:
-        arrays, meta = risk.to_arrays()
+        arrays, meta = risk
         save_file(arrays, str(ctx.output("risk.safetensors")))
         ctx.output("risk.json").write_text(json.dumps(meta, sort_keys=True) + "\n")
     info = TrainInfo(tasks=tasks, members=tp["members"], encoder=enc["encoder"], grid=enc["grid"],

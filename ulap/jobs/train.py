@@ -9,6 +9,7 @@ import numpy as np
 from safetensors.numpy import load_file
 
 from ulap.control.risk import EmbeddingRisk
+from ulap.predictor.device import torch_threads
 from ulap.predictor.ensemble import Ensemble
 from ulap.predictor.model import ULAPConfig
 from ulap.training.dataset import Partition, build_examples
@@ -43,7 +44,9 @@ def model_config(job: dict, ex) -> ULAPConfig:
 
 
 def train_job(job: dict) -> dict:
-    """Train member `job['member']` on its partition; returns what save_member needs, as plain data."""
+    """Train member `job['member']` on its partition; returns what save_member needs, as plain data. With
+    job["risk_bank"] the App. D embedding-risk bank of the trained member comes back too (arrays, meta,
+    k), computed here at the member's thread count rather than in the stage's process."""
 
     ex = examples_for(job)
     part = Partition.from_dict(job["partition"])
@@ -56,7 +59,12 @@ def train_job(job: dict) -> dict:
               f"selected {row['selected_epoch']})", file=sys.stderr, flush=True)
 
     member = train_member(ex, part, model_config(job, ex), tc, progress=progress)
-    return {"member": member, "examples": len(ex)}
+    out = {"member": member, "examples": len(ex)}
+    if job.get("risk_bank"):
+        with torch_threads(tc.threads):
+            risk, k_nn = fit_risk_bank(member, ex, part, job["tasks"])
+        out["risk"] = (risk.to_arrays() if risk is not None else None, k_nn)
+    return out
 
 
 def embeddings(member, ex, rows: np.ndarray, batch: int = 256) -> np.ndarray:
