@@ -69,3 +69,45 @@ def demo(tmp_path):
     root = tmp_path / "demo"
     shutil.copytree(DEMO, root, ignore=shutil.ignore_patterns("artifacts", "__pycache__"))
     return DemoProject(root)
+
+
+# ---- the suite leaves no process behind -----------------------------------------------------------
+# multiprocessing's helpers live as long as the interpreter that started them, by design
+_HELPERS = ("multiprocessing.resource_tracker", "multiprocessing.forkserver")
+
+
+def _descendants(root: int) -> dict[int, str]:
+    """{pid: command line} of the live (not zombie) processes below `root` (Linux /proc; {} elsewhere)."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z":
+            parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = {}, [root]
+    while frontier:
+        pid = frontier.pop()
+        for child, parent in parents.items():
+            if parent == pid and child not in found:
+                try:
+                    cmd = (Path("/proc") / str(child) / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                except OSError:
+                    continue
+                found[child] = cmd.strip()
+                frontier.append(child)
+    return {pid: cmd for pid, cmd in found.items() if not any(h in cmd for h in _HELPERS)}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_left_behind():
+    yield
+    import time
+
+    deadline = time.monotonic() + 10.0
+    left = _descendants(os.getpid())
+    while left and time.monotonic() < deadline:
+        time.sleep(0.5)
+        left = _descendants(os.getpid())
+    assert not left, f"processes left running by the test suite: {left}"

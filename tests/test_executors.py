@@ -85,16 +85,18 @@ def test_workers_grown_past_the_bound_are_replaced_at_the_next_scope():
     ex = Executor("local", 2, release=f"{__name__}:release_held", recycle_mb=400)
     try:
         ex.begin("small")
-        first = {p for _, p in ex.map(pid_of, list(range(4)))}
+        ex.map(pid_of, list(range(4)))
+        small = set(ex.worker_rss_mb())
         ex.begin("still-small")                       # workers far below the bound: kept
-        assert ex.recycled == 0 and {p for _, p in ex.map(pid_of, list(range(4)))} <= first
+        assert ex.recycled == 0 and small <= set(ex.worker_rss_mb())
         ex.map(hold_forever, [600] * 2)               # each worker that ran one now holds 600 MB
         assert max(ex.worker_rss_mb().values()) > 400
+        before = set(ex.worker_rss_mb())
         ex.begin("next")
         fresh = {p for _, p in ex.map(pid_of, list(range(4)))}
     finally:
         ex.close()
-    assert ex.recycled == 1 and not fresh & first
+    assert ex.recycled == 1 and small and fresh and not fresh & before
 
 
 _FOREVER: list = []

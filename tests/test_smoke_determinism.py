@@ -1,5 +1,7 @@
-"""Fresh runs reproduce every key: the smoke DAG built twice from empty stores (two roots) gives the
-same key for every stage and the same bytes for every non-volatile file."""
+"""Fresh runs reproduce every key whatever the worker count: the smoke DAG built from empty stores with the
+default workers and with `--workers 1` gives the same key for every stage instance and the same bytes for
+every non-volatile file. With ULAP_SMOKE_REFERENCE naming a store that `ulap run --manifest smoke` (default
+workers) built from empty, that store is the first of the two (.ci/run builds it anyway)."""
 from __future__ import annotations
 
 import json
@@ -13,31 +15,38 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def build(store: Path, reports: Path) -> None:
+def build(store: Path, reports: Path, *args: str) -> None:
     env = dict(os.environ, ULAP_ARTIFACTS=str(store), ULAP_REPORTS=str(reports), MUJOCO_GL="egl")
-    proc = subprocess.run([sys.executable, "-m", "stages.cli", "run", "--manifest", "smoke"], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=1500)
+    proc = subprocess.run([sys.executable, "-m", "stages.cli", "run", "--manifest", "smoke", *args], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=2400)
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 
 def artifacts(store: Path) -> dict[str, dict]:
-    """stage -> {key, files: {rel: sha256} of non-volatile outputs}."""
+    """stage instance -> {key, files: {rel: sha256} of non-volatile outputs}."""
     out = {}
-    for latest in sorted(store.glob("*/latest-smoke.json")):
-        stage = latest.parent.name
+    for latest in sorted(store.glob("*/latest-smoke*.json")):
+        instance = latest.parent.name + latest.name.removeprefix("latest-smoke").removesuffix(".json")
         key = json.loads(latest.read_text())["key"]
-        meta = json.loads((store / stage / key[:16] / "manifest.json").read_text())
+        meta = json.loads((latest.parent / key[:16] / "manifest.json").read_text())
         volatile = set(meta.get("volatile", ()))
-        out[stage] = {"key": key, "files": {rel: o["sha256"] for rel, o in meta["outputs"].items() if rel not in volatile}}
+        out[instance] = {"key": key, "files": {rel: o["sha256"] for rel, o in meta["outputs"].items()
+                                               if rel not in volatile}}
     return out
 
 
 @pytest.mark.slow
-def test_two_fresh_smoke_runs_give_identical_keys_and_bytes(tmp_path):
-    build(tmp_path / "a" / "artifacts", tmp_path / "a" / "reports")
-    build(tmp_path / "b" / "artifacts", tmp_path / "b" / "reports")
-    a, b = artifacts(tmp_path / "a" / "artifacts"), artifacts(tmp_path / "b" / "artifacts")
+def test_smoke_with_one_and_two_workers_gives_identical_keys_and_bytes(tmp_path):
+    reference = os.environ.get("ULAP_SMOKE_REFERENCE")
+    if reference and Path(reference).is_dir():
+        a_store = Path(reference)
+    else:
+        a_store = tmp_path / "a" / "artifacts"
+        build(a_store, tmp_path / "a" / "reports", "--workers", "2")
+    build(tmp_path / "b" / "artifacts", tmp_path / "b" / "reports", "--workers", "1")
+    a, b = artifacts(a_store), artifacts(tmp_path / "b" / "artifacts")
     assert sorted(a) == sorted(b) and {"collect", "evaluate", "report"} <= set(a)
+    assert any("@" in name for name in a)   # the chains' instances (latest-smoke@CHAIN.json) too
     for stage in a:
         assert a[stage]["key"] == b[stage]["key"], f"{stage}: keys differ"
         diff = sorted(rel for rel in set(a[stage]["files"]) | set(b[stage]["files"])
