@@ -97,9 +97,10 @@ def main(argv=None) -> int:
         print(f"\n| executor | first call (2/worker) s | {' | '.join(f'{n} episodes s' for n in counts)} | "
               f"s / episode ({last}) | episodes/min |")
         print("|---|---|" + "---|" * len(counts) + "---|---|")
-        per_min = {}
+        per_min, peaks = {}, {}
         for kind, workers in executors:
-            ex = Executor(kind, workers)
+            ex = Executor(kind, workers, release="ulap.jobs.cache:release")
+            ex.begin(f"bench {kind} x{workers}")   # a scope, as the engine opens per stage: peaks per worker
             try:
                 calls, base = [(2 * workers, 10)], 20     # (episodes, first initial state) per call
                 for n in counts:
@@ -114,11 +115,14 @@ def main(argv=None) -> int:
             finally:
                 ex.close()
             label = f"{kind} x{workers}"
+            peaks[label] = sorted(ex.peaks_mb().values(), reverse=True)
             per_min[label] = last / t[-1] * 60
             print(f"| {label} | {t[0]:.1f} | {' | '.join(f'{x:.1f}' for x in t[1:])} | "
                   f"{t[-1] / last:.3f} | {per_min[label]:.1f} |")
         first = next(iter(per_min))
         print(f"\nthroughput vs {first}: " + ", ".join(f"{k} {v / per_min[first]:.2f}x" for k, v in per_min.items()))
+        print("peak resident MB per process that ran items (evaluate, rho 0.5): "
+              + "; ".join(f"{k}: {', '.join(f'{mb:.0f}' for mb in v)}" for k, v in peaks.items()))
     return 0
 
 

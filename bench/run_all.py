@@ -6,7 +6,8 @@ import sys
 import time
 from pathlib import Path
 
-BENCHES = ["bench_engine.py", "bench_sim.py", "bench_ulap.py", "bench_eval.py", "bench_remote.py", "bench_proxy.py"]
+BENCHES = ["bench_engine.py", "bench_sim.py", "bench_ulap.py", "bench_train.py", "bench_eval.py", "bench_remote.py",
+           "bench_proxy.py"]
 
 
 def main() -> int:

@@ -1,0 +1,129 @@
+"""Training throughput of one ULAP member against this CPU's matrix-multiply rate, in one run.
+
+One training step (batch 96, the default robosuite shapes: 2 views of 7x7x320 EfficientNet-Lite0
+features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member trains in `train`:
+- samples/s of the step as `ulap.training.trainer` runs it (forward, Smooth-L1, backward, AdamW),
+  split into forward / backward / optimizer, and the same step without dropout (what the seeded
+  dropout masks cost);
+- the model's FLOPs per sample (counted from its matrix products) and the fraction of the float32
+  GEMM rate measured here on the model's own shapes (the CPU's practical peak);
+- bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU.
+
+    .venv/bin/python bench/bench_train.py [--steps 8] [--out results.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ulap.predictor.model import ULAP, ULAPConfig  # noqa: E402
+from ulap.training.trainer import masked_smooth_l1  # noqa: E402
+
+B = 96
+
+
+def config(dropout: float = 0.15) -> ULAPConfig:
+    return ULAPConfig(horizon=16, action_dim=7, proprio_dim=8, num_views=2, grid=7, num_tasks=4, feature_dim=320,
+                      dropout=dropout)
+
+
+def batch(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(B, 2, 320, 7, 7, generator=g), torch.randn(B, 8, generator=g), torch.randn(B, 16, 7, generator=g),
+            torch.zeros(B, dtype=torch.long), torch.randn(B, 16, 7, generator=g), torch.ones(B, 16))
+
+
+def step_times(c: ULAPConfig, steps: int) -> dict:
+    torch.manual_seed(0)
+    model = ULAP(c)
+    model.set_dropout_rng(np.random.Generator(np.random.PCG64([0, 1])))
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=6e-4, weight_decay=0.05)
+    feats, prop, hist, task, target, mask = batch()
+    parts = []
+    for i in range(steps + 2):
+        t0 = time.perf_counter()
+        pred, _ = model(feats, prop, hist, task)
+        loss = masked_smooth_l1(pred, target, mask, 1.0)
+        t1 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        t2 = time.perf_counter()
+        opt.step()
+        t3 = time.perf_counter()
+        if i >= 2:   # two warm-up steps
+            parts.append((t1 - t0, t2 - t1, t3 - t2))
+    fwd, bwd, optim = (float(np.median([p[k] for p in parts])) for k in range(3))
+    total = fwd + bwd + optim
+    return {"samples_per_s": round(B / total, 1), "step_ms": round(total * 1e3, 1),
+            "forward_ms": round(fwd * 1e3, 1), "backward_ms": round(bwd * 1e3, 1), "optimizer_ms": round(optim * 1e3, 1)}
+
+
+def count_flops(c: ULAPConfig) -> float:
+    """Forward FLOPs per sample from the matrix products (linear layers and attention), via the
+    profiler's FLOP counter on one eval-mode pass."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = ULAP(c).eval()
+    feats, prop, hist, task, _, _ = batch()
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        model(feats, prop, hist, task)
+    return counter.get_total_flops() / B
+
+
+def gemm_rate(m: int, k: int, n: int, dtype=torch.float32, reps: int = 10) -> float:
+    a, b = torch.randn(m, k).to(dtype), torch.randn(k, n).to(dtype)
+    for _ in range(2):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * m * k * n * reps / (time.perf_counter() - t0) / 1e9
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=8, help="timed training steps per measurement")
+    ap.add_argument("--out", type=Path, default=None, help="write the results JSON here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    tokens = B * (2 * 49 + 16 + 2)   # visual + action-history + proprio/aggregation tokens of a batch
+    shapes = {"qkv": (tokens, 192, 576), "ffn_in": (tokens, 192, 768), "ffn_out": (tokens, 768, 192),
+              "visual_proj": (B * 98, 320, 192)}
+    fp32 = {name: round(gemm_rate(*s), 1) for name, s in shapes.items()}
+    bf16 = {name: round(gemm_rate(*s, dtype=torch.bfloat16, reps=2), 1) for name, s in shapes.items()}
+    peak = max(fp32.values())
+    train = step_times(config(), args.steps)
+    no_dropout = step_times(config(dropout=0.0), args.steps)
+    fwd_flops = count_flops(config())
+    step_flops = 3 * fwd_flops   # backward ~ 2x forward (input and weight gradients)
+    achieved = train["samples_per_s"] * step_flops / 1e9
+    result = {
+        "threads": 1, "batch": B, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "gemm_gflops_fp32": fp32, "gemm_gflops_bf16": bf16,
+        "bf16_over_fp32": round(float(np.mean([bf16[k] / fp32[k] for k in fp32])), 3),
+        "forward_mflop_per_sample": round(fwd_flops / 1e6, 1),
+        "train_step": train, "train_step_without_dropout": no_dropout,
+        "achieved_gflops": round(achieved, 1), "fraction_of_gemm_peak": round(achieved / peak, 3),
+        "gemm_bound_samples_per_s": round(peak * 1e9 / step_flops, 1),
+        "dropout_share_of_step": round(1 - no_dropout["step_ms"] / train["step_ms"], 3),
+    }
+    text = json.dumps(result, indent=2)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
