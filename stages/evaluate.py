@@ -29,7 +29,14 @@ from ulap.io.tables import (
     TIME_BREAKDOWN,
     TIMING,
 )
-from ulap.jobs.evaluate import evaluate_episode, evaluation_items
+from ulap.jobs.evaluate import (
+    EvalResources,
+    EvalSpec,
+    evaluate_episode,
+    evaluation_items,
+    planned_conditions,
+    resources_needed,
+)
 from ulap.predictor.model import ULAPConfig, config_parameters
 from ulap.sim.registry import get_benchmark
 from ulap.training.artifact import TrainInfo
@@ -114,14 +121,16 @@ def run(ctx):
     info = TrainInfo.read(ctx.input("train").path)
     records = json.loads(ctx.input("audit").file("eval_states.json").read_text())
     p = ctx.params
-    memory = (lambda: rt_cache_memory(ctx, info, list(p["evaluate"]["tasks"])))
-    calibration = (lambda: sp_vla_calibration(ctx, info, list(p["evaluate"]["tasks"]), records))
-    items, tasks_of, inits_of = evaluation_items(p["benchmark"], p["evaluate"], p["encode"], base_policy(ctx),
-                                                 p["initial_states"]["eval_count"], info, records,
-                                                 str(ctx.input("train").path), memory, calibration,
-                                                 benchmark=p["benchmark"]["name"],
-                                                 disturbances=disturbances(p),
-                                                 act_dir=lambda: act_checkpoint(ctx, info))
+    spec = EvalSpec(bench=p["benchmark"], evaluate=p["evaluate"], encode=p["encode"],
+                    policy=base_policy(ctx), eval_count=p["initial_states"]["eval_count"],
+                    train_dir=str(ctx.input("train").path), benchmark=p["benchmark"]["name"], disturbances=disturbances(p))
+    # what the baselines need, resolved here before fan-out (paper App. B), only for the conditions that use it
+    need, tasks = resources_needed(planned_conditions(spec, info)), list(p["evaluate"]["tasks"])
+    resources = EvalResources(
+        act_dir=act_checkpoint(ctx, info) if "act_dir" in need else None,
+        rt_cache_dir=rt_cache_memory(ctx, info, tasks) if "rt_cache_dir" in need else None,
+        sp_vla_calibration=sp_vla_calibration(ctx, info, tasks, records) if "sp_vla_calibration" in need else None)
+    items, tasks_of, inits_of = evaluation_items(spec, info, records, resources)
     results = ctx.map(evaluate_episode, items, desc="episodes", group=by_task)
     rows = [r["row"] for r in results]
     for r in results:

@@ -270,28 +270,29 @@ def test_rt_cache_worker_executes_only_memory_chunks(tmp_path):
 
 
 def test_evaluation_items_carry_the_sp_vla_calibration_only_when_needed():
-    """App. B: the x8 / x32 variants run with the band calibrated (once) on training/validation episodes."""
-    from ulap.jobs.evaluate import evaluation_items
+    """App. B: the x8 / x32 variants run with the band calibrated (once, by the stage) on training/validation
+    episodes; the stage resolves it only when a condition needs it."""
+    from ulap.jobs.evaluate import EvalResources, EvalSpec, evaluation_items, planned_conditions, resources_needed
+    from ulap.training.artifact import TrainInfo
 
     bench = {"chunk_length": 16, "camera_size": 64, "stride": 4}
     enc = {"encoder": "efficientnet-lite0", "grid": 7, "backend": "torch", "theia_path": ""}
-    info = {"members": 1, "tasks": ["lift"]}
+    info = TrainInfo(tasks=["lift"], members=1, encoder="efficientnet-lite0", grid=7, horizon=16)
     records = [{"task": "lift", "id": "lift/eval/0000", "seed": 1, "split": "eval", "state": [0.0]}]
-    calls = []
+    band = EvalResources(sp_vla_calibration={"v_min": 0.1, "v_max": 0.7})
 
-    def calibrate():
-        calls.append(1)
-        return {"v_min": 0.1, "v_max": 0.7}
+    def spec(baselines):
+        return EvalSpec(bench=bench, encode=enc, policy="teacher", eval_count=1, train_dir="t",
+                        evaluate={"tasks": ["lift"], "fractions": ["0.5"], "families": ["single"], "baselines": baselines,
+                                  "recordings_per_condition": 0, "backend": "torch", "threads": 1})
 
-    def ev(baselines):
-        return {"tasks": ["lift"], "fractions": ["0.5"], "families": ["single"], "baselines": baselines,
-                "recordings_per_condition": 0, "backend": "torch", "threads": 1}
-
-    items, _, _ = evaluation_items(bench, ev(["sp_vla_official"]), enc, "teacher", 1, info, records, "t",
-                                   lambda: "", calibrate)
-    assert calls == [] and all("sp_vla_calibration" not in it for it in items)
-    items, _, _ = evaluation_items(bench, ev(["sp_vla_official", "sp_vla_x8", "sp_vla_x32"]), enc, "teacher", 1,
-                                   info, records, "t", lambda: "", calibrate)
-    assert calls == [1] and all(it["sp_vla_calibration"] == {"v_min": 0.1, "v_max": 0.7} for it in items)
-    with pytest.raises(ValueError, match="need sp_vla_calibration"):
-        evaluation_items(bench, ev(["sp_vla_x8"]), enc, "teacher", 1, info, records, "t", lambda: "")
+    official = spec(["sp_vla_official"])
+    assert resources_needed(planned_conditions(official, info)) == set()
+    items, _, _ = evaluation_items(official, info, records)
+    assert items and all("sp_vla_calibration" not in it for it in items)
+    variants = spec(["sp_vla_official", "sp_vla_x8", "sp_vla_x32"])
+    assert resources_needed(planned_conditions(variants, info)) == {"sp_vla_calibration"}
+    items, _, _ = evaluation_items(variants, info, records, band)
+    assert all(it["sp_vla_calibration"] == {"v_min": 0.1, "v_max": 0.7} for it in items)
+    with pytest.raises(ValueError, match="needs sp_vla_calibration, which the stage did not resolve"):
+        evaluation_items(spec(["sp_vla_x8"]), info, records)

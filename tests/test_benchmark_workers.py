@@ -150,7 +150,8 @@ def test_sp_vla_and_rt_cache_use_the_layout():
 
 
 def test_evaluation_items_carry_the_benchmark_only_when_given():
-    from ulap.jobs.evaluate import evaluation_items
+    from ulap.jobs.evaluate import EvalSpec, evaluation_items
+    from ulap.training.artifact import TrainInfo
 
     bench = {"chunk_length": 16, "camera_size": 64, "stride": 4}
     enc = {"encoder": "efficientnet-lite0", "grid": 7, "backend": "torch", "theia_path": ""}
@@ -158,11 +159,12 @@ def test_evaluation_items_carry_the_benchmark_only_when_given():
           "recordings_per_condition": 0, "backend": "torch", "threads": 1}
     records = [{"task": "reach-v3", "id": "reach-v3/eval/0000", "seed": 1, "split": "eval", "state": [0.0],
                 "benchmark": "metaworld", "placement": "id"}]
-    info = {"members": 1, "tasks": ["reach-v3"]}
-    plain, _, _ = evaluation_items(bench, ev, enc, "teacher", 1, info, records, "t", lambda: "")
+    info = TrainInfo(tasks=["reach-v3"], members=1, encoder="efficientnet-lite0", grid=7, horizon=16)
+    spec = EvalSpec(bench=bench, evaluate=ev, encode=enc, policy="teacher", eval_count=1, train_dir="t")
+    plain, _, _ = evaluation_items(spec, info, records)
     assert plain and all("benchmark" not in it and "disturbances" not in it for it in plain)
-    named, _, _ = evaluation_items(bench, ev, enc, "teacher", 1, info, records, "t", lambda: "",
-                                   benchmark="metaworld", disturbances={"pushes": 1})
+    named, _, _ = evaluation_items(EvalSpec(**{**spec.__dict__, "benchmark": "metaworld",
+                                               "disturbances": {"pushes": 1}}), info, records)
     assert all(it["benchmark"] == "metaworld" and it["disturbances"] == {"pushes": 1} for it in named)
 
 

@@ -10,7 +10,7 @@ action layout reaches the local path (bounds, gripper dims) and the controllers 
 """
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass
 
 from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.baselines.conditions import baseline_conditions, load_memory, needs_calibration
@@ -33,7 +33,8 @@ from ulap.remote.client import InfrastructureError
 from ulap.sim.initial_states import record_benchmark, reset_to_record
 from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
-__all__ = ["Condition", "evaluate_episode", "evaluation_items", "grid_conditions", "latency_conditions", "local_predictor", "risk_model"]
+__all__ = ["Condition", "EvalResources", "EvalSpec", "evaluate_episode", "evaluation_items", "grid_conditions",
+           "latency_conditions", "local_predictor", "planned_conditions", "resources_needed", "risk_model"]
 
 
 def grid_conditions(ev: dict, horizon: int, members: int) -> list[Condition]:
@@ -129,47 +130,79 @@ def _evaluate_episode(item: dict) -> dict:
     return out
 
 
-def evaluation_items(bench: dict, ev: dict, enc: dict, policy: str, eval_count: int, info: TrainInfo,
-                     records: list[dict], train_dir: str, rt_cache_memory: Callable[[], str],
-                     sp_vla_calibration: Callable[[], dict] | None = None, *, benchmark: str | None = None,
-                     disturbances: dict | None = None, act_dir: Callable[[], str] | None = None):
+@dataclass(frozen=True)
+class EvalSpec:
+    """What every episode of one evaluate run shares: the manifest's benchmark, evaluate and encode
+    sections, the VLA (a policy spec: teacher, learned:DIR, remote:URL ...), eval states per task, the
+    train artifact's folder, and the backend name and seeded disturbances to put into every item (None:
+    the worker takes the records' benchmark and static scenes)."""
+    bench: dict
+    evaluate: dict
+    encode: dict
+    policy: str
+    eval_count: int
+    train_dir: str
+    benchmark: str | None = None
+    disturbances: dict | None = None
+
+
+@dataclass(frozen=True)
+class EvalResources:
+    """Values the baselines need, resolved by the stage before fan-out (paper App. B): the ACT checkpoint's
+    folder, RT-Cache's memory folder, SP-VLA x8 / x32's frozen motion band {v_min, v_max}."""
+    act_dir: str | None = None
+    rt_cache_dir: str | None = None
+    sp_vla_calibration: dict | None = None
+
+
+def planned_conditions(spec: EvalSpec, info: TrainInfo) -> list[tuple[Condition, list, int]]:
+    """(condition, tasks, initial states per task) of the grid and the latency-aware runs."""
+    ev, H = spec.evaluate, spec.bench["chunk_length"]
+    plan = [(c, ev["tasks"], spec.eval_count) for c in grid_conditions(ev, H, info.members)] if ev["tasks"] else []
+    if ev.get("latency"):
+        lat = ev["latency"]
+        plan += [(c, [lat["task"]], lat["episodes"]) for c in latency_conditions(lat, info.members)]
+    return plan
+
+
+def resources_needed(plan) -> set[str]:
+    """Which EvalResources fields the planned conditions need."""
+    families = {c.family for c, _, _ in plan}
+    return ({"act_dir"} if "act" in families else set()) | ({"rt_cache_dir"} if "rt_cache" in families else set()) \
+        | ({"sp_vla_calibration"} if any(needs_calibration(c) for c, _, _ in plan) else set())
+
+
+def evaluation_items(spec: EvalSpec, info: TrainInfo, records: list[dict], resources: EvalResources = EvalResources()):
     """One item per (condition, eval initial state), the first `recordings_per_condition` of each
-    condition recorded; returns (items, tasks per condition, initial states per condition).
-    `rt_cache_memory()` builds the RT-Cache memory and returns its directory, `sp_vla_calibration()` the
-    SP-VLA x8 / x32 calibration (paper App. B), `act_dir()` the ACT checkpoint's directory (the act stage);
-    each is called only if a condition needs it.
-    `benchmark` / `disturbances` (ulap/sim/benchmark.py, ulap/sim/disturbances.py) go into every item
-    when given; without them the worker takes the records' benchmark and no disturbances."""
-    H, K = bench["chunk_length"], info.members
+    condition recorded; returns (items, tasks per condition, initial states per condition). A condition
+    whose resource is missing from `resources` is a one-line ValueError."""
+    ev, H = spec.evaluate, spec.bench["chunk_length"]
     by_task: dict[str, list] = {}
     for r in records:
         by_task.setdefault(r["task"], []).append(r)
-    plan = [(c, ev["tasks"], eval_count) for c in grid_conditions(ev, H, K)] if ev["tasks"] else []
-    if ev.get("latency"):
-        lat = ev["latency"]
-        plan += [(c, [lat["task"]], lat["episodes"]) for c in latency_conditions(lat, K)]
+    plan = planned_conditions(spec, info)
+    missing = sorted(k for k in resources_needed(plan) if getattr(resources, k) is None)
+    if missing:
+        raise ValueError(f"evaluation_items: evaluate.baselines needs {', '.join(missing)}, which the stage did not resolve")
     # the local path's history: its trained horizon (train.horizon; paper App. LIBERO-Safety: 5 of a 10-action VLA chunk)
-    common = {"camera_size": bench["camera_size"], "chunk_length": H, "history_length": info.horizon,
-              "stride": bench["stride"],
-              "policy": policy, "train_dir": train_dir, "backend": ev["backend"], "threads": ev["threads"]}
-    if benchmark is not None:
-        common["benchmark"] = benchmark
-    if disturbances:
-        common["disturbances"] = dict(disturbances)
-    if any(c.family == "act" for c, _, _ in plan):
-        if act_dir is None:
-            raise ValueError("evaluation_items: evaluate.baselines has ACT conditions, which need act_dir")
-        common["act_dir"] = act_dir()
-    if any(c.family == "rt_cache" for c, _, _ in plan):
-        common["rt_cache_dir"] = rt_cache_memory()
-    if any(c.family in ("rt_cache", "act") for c, _, _ in plan):   # both encode the current views
+    common = {"camera_size": spec.bench["camera_size"], "chunk_length": H, "history_length": info.horizon,
+              "stride": spec.bench["stride"], "policy": spec.policy, "train_dir": spec.train_dir,
+              "backend": ev["backend"], "threads": ev["threads"]}
+    if spec.benchmark is not None:
+        common["benchmark"] = spec.benchmark
+    if spec.disturbances:
+        common["disturbances"] = dict(spec.disturbances)
+    families = {c.family for c, _, _ in plan}
+    if "act" in families:
+        common["act_dir"] = resources.act_dir
+    if "rt_cache" in families:
+        common["rt_cache_dir"] = resources.rt_cache_dir
+    if families & {"rt_cache", "act"}:   # both encode the current views
+        enc = spec.encode
         common["encoder"] = {"name": enc["encoder"], "grid": enc["grid"], "backend": enc["backend"],
                              "theia_path": enc["theia_path"]}
     if any(needs_calibration(c) for c, _, _ in plan):
-        if sp_vla_calibration is None:
-            raise ValueError("evaluation_items: evaluate.baselines has SP-VLA x8 / x32, which need sp_vla_calibration")
-        cal = sp_vla_calibration()
-        common["sp_vla_calibration"] = {k: float(cal[k]) for k in ("v_min", "v_max")}  # the frozen band
+        common["sp_vla_calibration"] = {k: float(resources.sp_vla_calibration[k]) for k in ("v_min", "v_max")}
     items, tasks_of, inits_of = [], {}, {}
     for cond, tasks, count in plan:
         tasks_of[cond.name], inits_of[cond.name] = list(tasks), count
