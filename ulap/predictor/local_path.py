@@ -211,15 +211,13 @@ class LocalPredictor:
             raise FastPathError(f"images: got {arr.shape[0]} views, expected {self.ensemble.config.num_views}")
         if arr.shape[1:3] == (224, 224):
             return np.ascontiguousarray(arr.transpose(0, 3, 1, 2), dtype=np.float32)
-        return resize_batch(torch.from_numpy(arr)).numpy()
+        with torch_threads(self.threads):
+            return resize_batch(torch.from_numpy(arr)).numpy()
 
     def predict(self, images, state, history, task_index: int, language=None):
-        """(chunk [H, Da], member embeddings); torch work (resizing, the eager graph) runs at `threads` and
-        the process's thread count is restored after (CPU results depend on it)."""
-        with torch_threads(self.threads):
-            return self._predict(images, state, history, task_index, language)
-
-    def _predict(self, images, state, history, task_index: int, language=None):
+        """(chunk [H, Da], member embeddings). Torch work (resizing, the eager graph) runs at `threads`, the
+        process's thread count restored after (CPU results depend on it); only that work switches it,
+        because a switch costs ~8 ms here (measured): the ONNX path on 224^2 views never touches torch."""
         c = self.ensemble.config
         pixels = self._pixels(images)
         proprio = np.asarray(state, np.float32).reshape(1, -1)
@@ -239,7 +237,7 @@ class LocalPredictor:
                 feed["language"] = lang
             chunks, embs = self.session.run(None, feed)
         else:
-            with torch.inference_mode():
+            with torch_threads(self.threads), torch.inference_mode():
                 args = [torch.from_numpy(x).to(self.device) for x in (pixels, proprio, hist, task)]
                 lang_t = None if lang is None else torch.from_numpy(lang).to(self.device)
                 chunks, embs = (t.cpu().numpy() for t in self.graph(*args, lang_t))
