@@ -48,6 +48,15 @@ class DemoProject:
         return subprocess.Popen([sys.executable, "demo_app.py", *args], cwd=self.root, env=self.env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
+    def wait_for(self, pattern: str, under: str = ".locks", timeout: float = 30.0) -> None:
+        """Until a file matching `pattern` appears under artifacts/<under> (e.g. a running stage's lock)."""
+        import time
+
+        folder = self.root / "artifacts" / under
+        deadline = time.time() + timeout
+        while time.time() < deadline and not any(folder.glob(pattern)):
+            time.sleep(0.05)
+
     def ran(self, proc) -> set[str]:
         return {line.split()[0].strip("[]") for line in proc.stderr.splitlines() if " ran " in line and line.startswith("[")}
 

@@ -73,9 +73,7 @@ def test_sigkill_mid_write_leaves_no_artifact_and_rerun_matches(demo):
     demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.2"))
     proc = demo.popen("run", "numbers")
     tmp = demo.root / "artifacts" / ".tmp"
-    deadline = time.time() + 30
-    while time.time() < deadline and not any(tmp.glob("numbers-*/numbers.csv")):
-        time.sleep(0.05)
+    demo.wait_for("numbers-*/numbers.csv", under=".tmp")
     time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -148,10 +146,7 @@ def test_concurrent_run_without_wait_refuses_clearly(demo):
 def test_a_second_run_waits_for_the_first_by_default(demo):
     demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.1"))
     a = demo.popen("run", "numbers")
-    locks = demo.root / "artifacts" / ".locks"
-    deadline = time.time() + 30
-    while time.time() < deadline and not any(locks.glob("numbers.*.lock")):
-        time.sleep(0.05)
+    demo.wait_for("numbers.*.lock")
     b = demo.cli("run", "numbers", check=False, timeout=120)
     a.communicate(timeout=120)
     assert a.returncode == 0 and b.returncode == 0, b.stderr

@@ -115,10 +115,7 @@ def test_killed_builder_leaves_no_lock(demo):
 
     demo.manifest(BASE.replace("seed = 1", "seed = 1\nsleep_s = 0.2"))
     proc = demo.popen("run", "numbers")
-    locks = demo.root / "artifacts" / ".locks"
-    deadline = time.time() + 30
-    while time.time() < deadline and not any(locks.glob("numbers.*.lock")):
-        time.sleep(0.05)
+    demo.wait_for("numbers.*.lock")
     assert "is being run by PID" in demo.cli("run", "numbers", "--no-wait", check=False).stderr
     proc.send_signal(signal.SIGKILL)
     proc.wait()
