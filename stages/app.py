@@ -64,17 +64,6 @@ def base_encoder_weights(params) -> list[str]:
     return encoder_weights({"encode": {"encoder": params["base"]["encoder"]}})
 
 
-def system_fonts(params) -> list[str]:
-    """The system font directories the figure renderer (vl-convert's resvg) loads beside its bundled
-    fonts: a face installed there can replace the bundled one and change every PNG (measured: installing
-    Debian's fonts-liberation changed them, the SVGs stayed the same), so their content enters the keys
-    of the stages that render PNGs."""
-    home = Path(os.environ.get("HOME") or "~").expanduser()
-    data_home = Path(os.environ.get("XDG_DATA_HOME") or home / ".local" / "share")
-    dirs = [Path("/usr/share/fonts"), Path("/usr/local/share/fonts"), home / ".fonts", data_home / "fonts"]
-    return sorted({str(d) for d in dirs if d.is_dir()})
-
-
 def export_report(artifact: Path, reports: Path) -> None:
     """Copy the report into reports/<manifest>/ (the artifact stays the source of truth)."""
     reports.mkdir(parents=True, exist_ok=True)
@@ -149,19 +138,19 @@ STAGES = [
                   "evaluate.threads", "costs", "encode.backend") + ENCODER, data_paths=encoder_weights,
           outputs=("measured.json", "costs.csv", "costs_measured.csv", "comparison_costs.csv"),
           description="time/energy per successful episode; this machine's latencies measured (volatile)"),
-    Stage("figures", "stages.figures:run", deps=("evaluate", "costs", "replay"), data_paths=system_fonts,
+    Stage("figures", "stages.figures:run", deps=("evaluate", "costs", "replay"),
           outputs=("figures.json",), optional_outputs=("figures/*",), description="figures (Vega-Lite -> SVG/PNG)"),
     Stage("claims", "stages.claims:run", params=("claims",), outputs=("claims.md", "claims.csv"),
           description="audit the paper's reported numbers"),
     Stage("report", "stages.report:run", deps=("claims",),
           deps_all_variants=("base", "collect", "audit", "train", "act", "evaluate", "replay", "plan", "costs", "figures"),
-          gather_groups=("benchmarks",), params=("report",), reads_manifest_name=True, data_paths=system_fonts,
+          gather_groups=("benchmarks",), params=("report",), reads_manifest_name=True,
           outputs=("index.html", "report.md", "claims.md"), optional_outputs=("figures/*",),
           export=export_report, description="HTML + Markdown report: main table across [benchmarks.*], one "
                                             "part per benchmark chain, claims audit"),
     Stage("variants", "stages.variants:run", deps_all_variants=("evaluate",), gather_groups=("variants",),
           params=("encode.grid", "encode.encoder", "report.title"), reads_manifest_name=True, export=export_variants,
-          data_paths=system_fonts, outputs=("variants.csv", "variants_findings.csv", "variants_cliff.csv", "index.html",
+          outputs=("variants.csv", "variants_findings.csv", "variants_cliff.csv", "index.html",
                                             "report.md"), optional_outputs=("figures/*",),
           description="each [variants.NAME] vs the base: frontier, exact McNemar + Holm per fraction, paper findings"),
 ]

@@ -94,16 +94,3 @@ def test_default_and_smoke_have_benchmark_chains_but_no_variant_instances(app):
         assert e.instance("report").deps.count("evaluate") == 1 and len(
             [d for d in e.instance("report").deps if d.startswith("evaluate")]) == 1 + len(m.variants)
 
-
-def test_system_fonts_enter_the_keys_of_the_stages_that_render_pngs(app, tmp_path, monkeypatch):
-    """vl-convert's PNGs use a system face over its bundled one when both exist (installing Debian's
-    fonts-liberation changed every PNG here): a font added to a font folder must stale the figures."""
-    home = tmp_path / "home"
-    (home / ".fonts").mkdir(parents=True)
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.delenv("XDG_DATA_HOME", raising=False)
-    before = {s: engine(app, tmp_path).data_hashes(s, engine(app, tmp_path).params(s))
-              for s in ("figures", "report", "variants", "evaluate")}
-    (home / ".fonts" / "Extra.ttf").write_bytes(b"not really a font, but new content")
-    after = {s: engine(app, tmp_path).data_hashes(s, engine(app, tmp_path).params(s)) for s in before}
-    assert [s for s in before if before[s] != after[s]] == ["figures", "report", "variants"]

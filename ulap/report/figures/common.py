@@ -1,18 +1,22 @@
 """Shared helpers for the figure builders: row parsing, family styles, offline rendering.
 
 Figures are Vega-Lite specs rendered with vl-convert (bundled JS and fonts, no network).
-Data is always embedded inline and external URLs are refused (allowed_base_urls=[]).
+Data is always embedded inline and external URLs are refused (allowed_base_urls=[]). vl-convert builds
+its font database once per process from the system's fontconfig folders plus its bundled fonts, and a
+system face of the bundled family wins (installing Debian's fonts-liberation changed every PNG here,
+the SVGs stayed the same); the first render therefore builds it under fonts.conf, whose only folder
+does not exist, so PNGs depend on no system font.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 VL_VERSION = "5.21"          # pinned so that a vl-convert upgrade cannot silently change output
-FONT = "Liberation Sans"     # bundled inside vl-convert; a system face of that family can replace it in
-                             # PNGs (SVGs name the family only), so the system font folders enter the keys
-                             # of the stages that render (stages/app.py system_fonts)
+FONT = "Liberation Sans"     # bundled inside vl-convert (the only fonts the renderer sees: fonts.conf)
+FONTCONFIG = Path(__file__).with_name("fonts.conf")
 PNG_SCALE = 2.0
 
 # Paper Fig. "ulap-fixed-suites": orange circles = single predictor, raspberry squares = ensemble.
@@ -111,9 +115,32 @@ def rho_label(rho: float | None) -> str:
     return out + "0" if out.endswith(".") else out
 
 
+_FONTS_READY: list = []
+
+
+def _converter():
+    """vl_convert, its font database built from its bundled fonts only (once per process); the process's
+    FONTCONFIG_FILE is restored after, so nothing else (a browser, another library) is affected."""
+    import vl_convert as vlc
+
+    if not _FONTS_READY:
+        old = os.environ.get("FONTCONFIG_FILE")
+        os.environ["FONTCONFIG_FILE"] = str(FONTCONFIG)
+        try:
+            vlc.vegalite_to_png({"mark": "text", "encoding": {"text": {"value": "Aa"}}}, vl_version=VL_VERSION,
+                                allowed_base_urls=[])
+        finally:
+            if old is None:
+                os.environ.pop("FONTCONFIG_FILE", None)
+            else:
+                os.environ["FONTCONFIG_FILE"] = old
+        _FONTS_READY.append(True)
+    return vlc
+
+
 def render(spec: dict) -> tuple[str, str, bytes]:
     """Spec -> (json text, svg text, png bytes), offline and deterministic."""
-    import vl_convert as vlc
+    vlc = _converter()
 
     spec_json = json.dumps(spec, indent=2, sort_keys=True, ensure_ascii=False) + "\n"
     try:
