@@ -17,7 +17,7 @@ from pipeline.stage import Stage
 from pipeline.statcache import StatCache
 
 # Bump whenever engine code changes how keys are computed or what an artifact contains
-# (tests/test_engine_format.py pins the source that does so).
+# (tests/pipeline/test_engine_format.py pins the source that does so).
 ENGINE_FORMAT = 3
 
 

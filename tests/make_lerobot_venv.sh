@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # A separate virtual environment with the real `lerobot` LeRobotDataset reader, for
-# tests/test_lerobot.py::test_real_lerobot_reader_opens_export (skipped where it is absent).
+# tests/ulap/io/test_lerobot.py::test_real_lerobot_reader_opens_export (skipped where it is absent).
 # lerobot 0.5+ needs Python >= 3.12, for which no CPU torch wheel is at hand here; lerobot 0.4.4 is the
 # newest release for Python 3.11 and reads the same dataset format (CODEBASE_VERSION "v3.0").
 # No CUDA: torch 2.13.0 CPU from the local wheels, torchvision 0.28.0 --no-deps (its wheel is built

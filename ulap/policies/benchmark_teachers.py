@@ -14,9 +14,9 @@ current privileged state, executed open loop. One Policy per env, `make_teacher(
 Interleaving contract (paper §3: the VLA is called at some chunk boundaries only, the local
 predictor fills the others): every teacher's next chunk depends only on the current simulator
 state and the task, never on whether the previous chunk was its own (ulap/control/interleaving.py
-checks it with a nudged copy of the teacher on the local decisions; tests/test_interleaving.py).
+checks it with a nudged copy of the teacher on the local decisions; tests/ulap/control/test_interleaving.py).
 Without disturbances an executed chunk reproduces the planned steps bit for bit, so the open-loop
-teacher does exactly what the reactive expert would (tests/test_benchmarks.py checks both).
+teacher does exactly what the reactive expert would (tests/ulap/sim/test_benchmarks.py checks both).
 """
 from __future__ import annotations
 

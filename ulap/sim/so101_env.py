@@ -26,7 +26,7 @@ the state (a full MjData copy and the env's IK target), the controller runs H st
 brings the env back. Nothing of the controller is kept between chunks, so the teacher's next chunk
 depends only on the state and the task, whoever executed the last one (the interleaving contract,
 ulap/control/interleaving.py). Stepped one action at a time, the rebuilt controller does exactly
-what the shipped controller does (tests/test_interleaving.py checks every step of disturbed
+what the shipped controller does (tests/ulap/control/test_interleaving.py checks every step of disturbed
 episodes).
 
 Cameras: the shipped scene has one camera, `front` (primary). The SO-101 model has no wrist
@@ -169,7 +169,7 @@ def simplify_visual_meshes(model: mujoco.MjModel, cell: float = VISUAL_CELL_M) -
     """Fewer triangles for the meshes that only visual geoms (group 2) draw, in place: vertices
     closer than `cell` merge into one of them (vertex clustering), degenerate and duplicate faces
     go. Vertex positions are untouched and collisions use the meshes' convex hulls (mesh_graph),
-    so the physics stays bit for bit the same (tests/test_benchmarks.py checks a rollout).
+    so the physics stays bit for bit the same (tests/ulap/sim/test_benchmarks.py checks a rollout).
     Returns (faces before, faces after)."""
     mesh = mujoco.mjtGeom.mjGEOM_MESH
     visual = {int(model.geom_dataid[g]) for g in range(model.ngeom)

@@ -20,7 +20,7 @@ from ulap.io.observation import IMAGE, WRIST_IMAGE
 from ulap.io.tables import COLLECT_EPISODES
 from ulap.jobs.lerobot_import import import_dataset
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 LEROBOT_PYTHON = Path(os.environ.get("ULAP_LEROBOT_PYTHON", "/tmp/lerobot-venv/bin/python"))
 SIZE, STRIDE, H = 32, 4, 16
 BENCH = {"tasks": ["lift"], "camera_size": SIZE, "chunk_length": H, "stride": STRIDE, "exec_horizon": {}}

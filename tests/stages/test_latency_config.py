@@ -8,7 +8,7 @@ from pipeline.manifest import load_manifest
 from stages.config import ManifestSchema
 from ulap.predictor.model import PRESETS, ULAP, ULAPConfig, count_parameters
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _latency():

@@ -10,7 +10,7 @@ from pipeline.engine import Engine
 from pipeline.manifest import load_manifest
 from stages.app import build_app
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

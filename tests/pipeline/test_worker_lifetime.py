@@ -36,7 +36,7 @@ def _alive(pid: int) -> bool:
 
 def test_workers_exit_within_seconds_of_a_killed_parent(tmp_path):
     script = tmp_path / "run.py"
-    script.write_text(SCRIPT.format(root=str(Path(__file__).resolve().parents[1])))
+    script.write_text(SCRIPT.format(root=str(Path(__file__).resolve().parents[2])))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
         workers = [int(p) for p in proc.stdout.readline().split()]

@@ -20,7 +20,7 @@ from ulap.sim.initial_states import (
 from ulap.sim.render import RenderSettings
 from ulap.sim.robosuite_tasks import task_spec, task_ids
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 SIZE = 64
 
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 from pipeline.stage import Context, InputArtifact
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_grouped_items_run_together_and_results_keep_item_order(tmp_path):

@@ -106,7 +106,7 @@ def test_reset_is_deterministic(envs, bench, task):
     first = _run_hash(env, 5)
     assert _run_hash(env, 6) != first
     assert _run_hash(env, 5) == first
-    if bench != "robosuite":  # robosuite: tests/test_sim.py checks a fresh env
+    if bench != "robosuite":  # robosuite: tests/ulap/sim/test_sim.py checks a fresh env
         fresh = get_benchmark(bench).make_env(task, SIZE)
         assert _run_hash(fresh, 5) == first
         fresh.close()

@@ -32,7 +32,7 @@ from ulap.io.observation import IMAGE, STATE, WRIST_IMAGE
 from ulap.training.checkpoint import selected_row
 from ulap.training.dataset import build_examples, split_episodes
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 TINY = dict(dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_decoder_layers=1,
             n_vae_encoder_layers=1, dropout=0.0)
 

@@ -4,7 +4,7 @@ from pathlib import Path
 
 from ulap.control.conditions import hybrid_conditions
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 EV = {"fractions": ["0.2", "0.5", "1.0"], "families": ["single", "ensemble"], "risk_aware": True}
 
 

@@ -73,7 +73,7 @@ def test_exec_horizon_and_history():
     assert not r.success and r.frames == [] and r.states is None
 
 
-# latency-aware execution (paper §4.5): tests/test_latency.py
+# latency-aware execution (paper §4.5): tests/ulap/control/test_latency.py
 
 
 def test_stops_at_success_mid_chunk():

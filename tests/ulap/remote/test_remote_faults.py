@@ -24,7 +24,7 @@ from ulap.remote.client import InfrastructureError, RemoteError, RemotePolicy
 from ulap.remote.dummy import DummyPolicy, make_dummy
 from ulap.remote.server import PolicyServer
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def obs(i=0, **extra):

@@ -28,7 +28,7 @@ from ulap.control.rollout import run_episode
 from ulap.io.observation import IMAGE
 from ulap.report.baselines_table import baseline_table
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 
 
 class FakeEnv:
