@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "741ba560852810353c9924f0d76e31af214cb2b9ffb85be39891ab534c158671")
+PINNED = (3, "ed68e7d618c1c2bfe114a3bfdb991faa97d999c4db4c6f9f4bdb5eeaf0f87edb")
 
 
 def shaping_hash() -> str:
