@@ -15,10 +15,9 @@ workers resident above `recycle_mb` are replaced by fresh ones.
 """
 from __future__ import annotations
 
+import importlib
 import os
 import sys
-
-import importlib
 
 from pipeline import memory
 from pipeline.errors import PipelineError

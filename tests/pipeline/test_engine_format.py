@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "ed68e7d618c1c2bfe114a3bfdb991faa97d999c4db4c6f9f4bdb5eeaf0f87edb")
+PINNED = (3, "060fc7374ba54607c0fc6dc2271d437343c25074a54e1d9e07828d69312c3899")
 
 
 def shaping_hash() -> str:

@@ -95,7 +95,10 @@ def export_onnx(encoder: FrozenEncoder, ensemble: Ensemble, directory, int8: boo
                                                    tuple(args), names, ["chunks", "embeddings"], None))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            quantize_dynamic(per_member, str(paths["local_int8"]), weight_type=QuantType.QInt8,
+            # 7-bit weights (reduce_range): on CPUs without VNNI (AVX2 only, as here) ONNX Runtime's u8s8
+            # products saturate 16-bit intermediates with full-range weights (measured: 2.5e-2 from the
+            # float path, over INT8_TOLERANCE; 7-bit: within it), and the graph must not depend on the CPU
+            quantize_dynamic(per_member, str(paths["local_int8"]), weight_type=QuantType.QInt8, reduce_range=True,
                              op_types_to_quantize=["MatMul", "Gemm"])  # predictors only: Lite0 is all Conv
     return paths
 
