@@ -181,7 +181,8 @@ def evaluation_items(spec: EvalSpec, info: TrainInfo, records: list[dict], resou
     for r in records:
         by_task.setdefault(r["task"], []).append(r)
     plan = planned_conditions(spec, info)
-    missing = sorted(k for k in resources_needed(plan) if getattr(resources, k) is None)
+    need = resources_needed(plan)
+    missing = sorted(k for k in need if getattr(resources, k) is None)
     if missing:
         raise ValueError(f"evaluation_items: evaluate.baselines needs {', '.join(missing)}, which the stage did not resolve")
     # the local path's history: its trained horizon (train.horizon; paper App. LIBERO-Safety: 5 of a 10-action VLA chunk)
@@ -192,16 +193,15 @@ def evaluation_items(spec: EvalSpec, info: TrainInfo, records: list[dict], resou
         common["benchmark"] = spec.benchmark
     if spec.disturbances:
         common["disturbances"] = dict(spec.disturbances)
-    families = {c.family for c, _, _ in plan}
-    if "act" in families:
+    if "act_dir" in need:
         common["act_dir"] = resources.act_dir
-    if "rt_cache" in families:
+    if "rt_cache_dir" in need:
         common["rt_cache_dir"] = resources.rt_cache_dir
-    if families & {"rt_cache", "act"}:   # both encode the current views
+    if need & {"act_dir", "rt_cache_dir"}:   # both encode the current views
         enc = spec.encode
         common["encoder"] = {"name": enc["encoder"], "grid": enc["grid"], "backend": enc["backend"],
                              "theia_path": enc["theia_path"]}
-    if any(needs_calibration(c) for c, _, _ in plan):
+    if "sp_vla_calibration" in need:
         common["sp_vla_calibration"] = {k: float(resources.sp_vla_calibration[k]) for k in ("v_min", "v_max")}
     items, tasks_of, inits_of = [], {}, {}
     for cond, tasks, count in plan:
