@@ -2,9 +2,10 @@
 
 One training step (batch 96, the default robosuite shapes: 2 views of 7x7x320 EfficientNet-Lite0
 features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member trains in `train`:
-- samples/s of the step as `ulap.training.trainer` runs it (forward, Smooth-L1, backward, AdamW),
-  split into forward / backward / optimizer, and the same step without dropout (what the seeded
-  dropout masks cost);
+- samples/s of the step as `ulap.training.trainer` runs it (forward, Smooth-L1, backward, AdamW, inside
+  `ulap.training.heap.steady_heap`), split into forward / backward / optimizer, beside the previous
+  implementation (the same step on glibc's default heap, which re-faults the large blocks every step)
+  and the same step without dropout (what the seeded dropout masks cost);
 - the model's FLOPs per sample (counted from its matrix products) and the fraction of the float32
   GEMM rate measured here on the model's own shapes (the CPU's practical peak);
 - bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU.
@@ -14,6 +15,7 @@ features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -26,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ulap.predictor.model import ULAP, ULAPConfig  # noqa: E402
+from ulap.training.heap import steady_heap  # noqa: E402
 from ulap.training.trainer import masked_smooth_l1  # noqa: E402
 
 B = 96
@@ -42,7 +45,12 @@ def batch(seed: int = 0):
             torch.zeros(B, dtype=torch.long), torch.randn(B, 16, 7, generator=g), torch.ones(B, 16))
 
 
-def step_times(c: ULAPConfig, steps: int) -> dict:
+def step_times(c: ULAPConfig, steps: int, steady: bool = True) -> dict:
+    with steady_heap() if steady else contextlib.nullcontext():
+        return _step_times(c, steps)
+
+
+def _step_times(c: ULAPConfig, steps: int) -> dict:
     torch.manual_seed(0)
     model = ULAP(c)
     model.set_dropout_rng(np.random.Generator(np.random.PCG64([0, 1])))
@@ -102,6 +110,7 @@ def main(argv=None) -> int:
     fp32 = {name: round(gemm_rate(*s), 1) for name, s in shapes.items()}
     bf16 = {name: round(gemm_rate(*s, dtype=torch.bfloat16, reps=2), 1) for name, s in shapes.items()}
     peak = max(fp32.values())
+    previous = step_times(config(), args.steps, steady=False)   # first: glibc's thresholds as a fresh worker has them
     train = step_times(config(), args.steps)
     no_dropout = step_times(config(dropout=0.0), args.steps)
     fwd_flops = count_flops(config())
@@ -112,7 +121,9 @@ def main(argv=None) -> int:
         "gemm_gflops_fp32": fp32, "gemm_gflops_bf16": bf16,
         "bf16_over_fp32": round(float(np.mean([bf16[k] / fp32[k] for k in fp32])), 3),
         "forward_mflop_per_sample": round(fwd_flops / 1e6, 1),
-        "train_step": train, "train_step_without_dropout": no_dropout,
+        "train_step": train, "train_step_previous": previous,
+        "speedup_over_previous": round(train["samples_per_s"] / previous["samples_per_s"], 2),
+        "train_step_without_dropout": no_dropout,
         "achieved_gflops": round(achieved, 1), "fraction_of_gemm_peak": round(achieved / peak, 3),
         "gemm_bound_samples_per_s": round(peak * 1e9 / step_flops, 1),
         "dropout_share_of_step": round(1 - no_dropout["step_ms"] / train["step_ms"], 3),

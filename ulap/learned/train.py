@@ -33,6 +33,7 @@ from ulap.baselines.act.train import ACTPolicy, ACTTrainConfig, TrainedACT, load
 from ulap.learned.config import ARCHITECTURES, BaseError, BaseTrainSettings, base_config
 from ulap.learned.model import ChunkMLP, ChunkMLPConfig
 from ulap.training.dataset import Examples, NormStats, Partition, compute_stats, split_episodes
+from ulap.training.heap import steady_heap
 
 FORMAT = "ulap.learned_base.v1"
 SPLIT = (0.85, 0.15, 0.0)    # train / val / test by episode: the base has no held-out test use
@@ -140,7 +141,7 @@ def _train_mlp(ex: Examples, part: Partition, config: ChunkMLPConfig, st: BaseTr
     old = torch.get_num_threads()
     torch.set_num_threads(st.threads)
     try:
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), steady_heap():
             torch.manual_seed(st.seed)
             model = ChunkMLP(config)
             order = np.random.Generator(np.random.PCG64([st.seed, 2]))

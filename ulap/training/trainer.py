@@ -22,6 +22,7 @@ from ulap.predictor.device import DeviceError, resolve_device
 from ulap.predictor.model import ULAP, ULAPConfig
 from ulap.training.checkpoint import CURVE_COLUMNS, TrainedMember, TrainingError
 from ulap.training.dataset import Examples, NormStats, Partition, compute_stats
+from ulap.training.heap import steady_heap
 
 __all__ = ["CURVE_COLUMNS", "TrainConfig", "TrainingError", "check_examples", "lr_at", "masked_smooth_l1",
            "resolve_device", "train_member"]
@@ -135,7 +136,7 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
     old_threads = torch.get_num_threads()
     torch.set_num_threads(tc.threads)
     try:
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), steady_heap():
             torch.manual_seed(tc.seed)
             model = ULAP(c).to(device)
             model.set_dropout_rng(np.random.Generator(np.random.PCG64([tc.seed, 1])))

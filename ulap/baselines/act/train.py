@@ -25,6 +25,7 @@ from safetensors.torch import load_file, save_file
 
 from ulap.baselines.act.model import ACT, ACTConfig, ACTError, act_loss, parameter_count
 from ulap.training.dataset import Examples, NormStats, Partition, compute_stats
+from ulap.training.heap import steady_heap
 
 WEIGHTS, META = "model.safetensors", "act.json"
 FORMAT = "ulap.act.v1"
@@ -104,7 +105,7 @@ def train_act(ex: Examples, partition: Partition, config: ACTConfig, tc: ACTTrai
     old = torch.get_num_threads()
     torch.set_num_threads(tc.threads)
     try:
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), steady_heap():
             torch.manual_seed(tc.seed)
             model = ACT(config)
             order = np.random.Generator(np.random.PCG64([tc.seed, 2]))

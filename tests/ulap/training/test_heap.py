@@ -1,0 +1,78 @@
+"""steady_heap keeps a training step's freed blocks for the next step (far fewer page faults) and gives
+the memory back on exit; training numerics do not depend on it. The allocator measurements run in a
+fresh interpreter, whose heap no other test has shaped."""
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from ulap.training.heap import steady_heap
+
+ROOT = Path(__file__).resolve().parents[3]
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+
+PROBE = textwrap.dedent("""
+    import json, resource, numpy as np, torch
+    from pipeline.memory import rss_mb
+    from ulap.training.heap import steady_heap
+    torch.set_num_threads(1)
+
+    def step_faults(steps=3):
+        # activations of ~50 MB, above glibc's largest mmap threshold, as a ULAP training step has
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(256, 2048), torch.nn.GELU(), torch.nn.Linear(2048, 256))
+        x = torch.randn(6000, 256)
+        for _ in range(2):
+            net(x).square().mean().backward()
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(steps):
+            net(x).square().mean().backward()
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+    out = {"outside": step_faults()}
+    with steady_heap():
+        out["inside"] = step_faults()
+    base = rss_mb()
+    with steady_heap():
+        big = np.ones((64 << 20) // 8)
+        del big
+        out["held_mb"] = rss_mb() - base
+    out["after_exit_mb"] = rss_mb() - base
+    print(json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def probe() -> dict:
+    done = subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_steps_fault_far_less_inside(probe):
+    assert probe["outside"] > 10_000                 # the default heap re-faults the large blocks every step
+    assert probe["inside"] < probe["outside"] / 5
+
+
+def test_memory_is_held_inside_and_returned_on_exit(probe):
+    assert probe["held_mb"] > 40                     # freed, kept for the next step
+    assert probe["after_exit_mb"] < 20               # trimmed on exit
+
+
+def test_training_is_bitwise_the_same_inside():
+    def one_step():
+        torch.manual_seed(0)
+        layer = torch.nn.Linear(512, 512)
+        opt = torch.optim.AdamW(layer.parameters(), lr=1e-3)
+        layer(torch.randn(4096, 512)).square().mean().backward()
+        opt.step()
+        return layer.weight.detach().clone()
+
+    plain = one_step()
+    with steady_heap():
+        steady = one_step()
+    assert torch.equal(plain, steady)
