@@ -34,6 +34,10 @@ camera, so this module adds one, `wrist`, to the gripper body (looking along the
 wrist camera on the real arm's gripper mount does) before compiling the scene. The shipped scene
 does not show the goal either; a green disc site (no physics) now marks it. Rendering: fast
 settings, shadows off, and fewer triangles for the visual meshes (`simplify_visual_meshes`).
+
+Control step: the shipped one, with its IK solved on scratch kinematics instead of the full
+`mj_forward` per iteration (ulap/sim/so101_ik.py; bit for bit the same trajectory, ~1.5x faster
+episodes measured here). `fast_ik=False` runs the shipped step.
 """
 from __future__ import annotations
 
@@ -67,6 +71,7 @@ from ulap.sim.benchmark import (
 )
 from ulap.sim.disturbances import Disturbances
 from ulap.sim.render import RenderSettings
+from ulap.sim.so101_ik import install as install_fast_step
 
 SPEED = 0.18                 # fraction of the shipped arm speed (see the module docstring)
 CONTROL_DT = 0.1             # s, the shipped 10 Hz
@@ -268,7 +273,7 @@ class SO101Env(MujocoBenchmarkEnv):
     placements = PLACEMENTS
 
     def __init__(self, task: TaskInfo, camera_size: int = 224, *, disturbances: Disturbances | None = None,
-                 render: RenderSettings | None = None, simplify_meshes: bool = True):
+                 render: RenderSettings | None = None, simplify_meshes: bool = True, fast_ik: bool = True):
         self.action = _action_layout()
         self.simplify_meshes, self._simplified = bool(simplify_meshes), False
         super().__init__(disturbances)
@@ -279,6 +284,8 @@ class SO101Env(MujocoBenchmarkEnv):
                                          random_block_position=False,
                                          render_spec=GymRenderingSpec(height=camera_size, width=camera_size))
         _with_wrist_camera(self._env)
+        if fast_ik:
+            install_fast_step(self._env)   # the same steps, IK on scratch kinematics (ulap/sim/so101_ik.py)
         self.model, self.data = self._env._model, self._env._data
         self._block = FreeObject(self.model, self.data, self.model.body("block").id)
         self._goal_body = self.model.body(GOAL_SITE).id
