@@ -195,7 +195,7 @@ def _matched_single(st: dict[str, dict], call_reduction: float) -> str | None:
 
 BASES = [("benchmark", "text"), ("base_policy", "text"), ("parameters", "int"), ("ulap_parameters", "int"),
          ("generated_chunk", "int"), ("demos_per_task", "int"), ("teacher_demo_success", "text"), ("epochs", "text"),
-         ("train_examples", "int"), ("val_l1", "fixed:4"), ("vla_only_by_suite", "text"), ("retention_claims", "text")]
+         ("train_examples", "int"), ("train_samples", "int"), ("val_l1", "fixed:4"), ("vla_only_by_suite", "text"), ("retention_claims", "text")]
 
 
 def base_rows(chains: list[Chain]) -> list[dict]:
@@ -220,7 +220,10 @@ def base_rows(chains: list[Chain]) -> list[dict]:
                      "teacher_demo_success": "; ".join(f"{k} {_pct(v)}" for k, v in
                                                        sorted(base.get("demo_success_rate", {}).items())),
                      "epochs": f"{base['selected_epoch']} of {base['epochs']}" if base else "",
-                     "train_examples": base.get("train_examples"), "val_l1": base.get("val_l1"),
+                     "train_examples": base.get("train_examples"),
+                     # the training's deterministic cost: examples x epochs (its wall time is volatile)
+                     "train_samples": base["train_examples"] * base["epochs"] if base else None,
+                     "val_l1": base.get("val_l1"),
                      "vla_only_by_suite": by_suite,
                      "retention_claims": ("not used: " + ", ".join(weak) + " below 50 %") if weak else "used"})
     return rows
@@ -429,6 +432,16 @@ def verify_overview(md_text: str, chains: list[Chain]) -> list[str]:
                 continue
             for col, src in zip(cols, ("success_rate", "call_reduction")):
                 check("longer_scenes", f"{cell['benchmark']}/{cond}", col, cell[col], want[src], "percent:1")
+    for cell in _cells(tables.get("bases")):
+        if cell["train_samples"] == format_value(None):
+            continue                                  # a teacher or remote VLA: no training
+        try:
+            epochs, examples = int(cell["epochs"].split(" of ")[1]), int(cell["train_examples"])
+        except (IndexError, ValueError):
+            problems.append(f"table bases: {cell['benchmark']} epochs {cell['epochs']!r} / train_examples "
+                            f"{cell['train_examples']!r}: expected 'S of E' and an integer")
+            continue
+        check("bases", cell["benchmark"], "train_samples", cell["train_samples"], examples * epochs, "int")
     if expected and not checked:
         problems.append("no derived numbers found to verify in the main table")
     return problems
@@ -491,7 +504,9 @@ def opening_sections(chains: list[Chain], latency: dict[str, list[dict]], figure
             "text": "The VLA of each chain: a scripted privileged-state teacher (plans on an exact simulator copy; "
                     "the reference), or a learned visuomotor base that sees only the two camera views, the "
                     "proprioception and the task, behaviour-cloned on teacher demonstrations (ulap/learned). "
-                    "Training wall time is a volatile measurement (the base artifact's timing.json; README).",
+                    "Training cost: train_samples = training examples x epochs, the same on every machine; its "
+                    "wall time is a measurement of one machine, so it lives in the base artifact's volatile "
+                    "timing.json and `ulap status` (README, Timings).",
             "tables": [table("bases", "Base policy per chain: size beside ULAP's, training, VLA-only success per "
                              "suite", base_rows(chains), BASES, keys)]},
            {"title": "The paper's findings beside ours",

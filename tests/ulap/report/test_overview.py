@@ -111,6 +111,11 @@ def test_real_robot_rows_follow_the_papers_formula():
         render_report("t", opening_sections([teacher, learned], {}, None, ["k"]), Path(d))
         md = (Path(d) / "report.md").read_text()
     assert verify_overview(md, [teacher, learned]) == []
+    # the bases table's training cost is recomputed from its examples and epochs
+    samples = format(LEARNED["base"]["train_examples"] * LEARNED["base"]["epochs"], "d")
+    assert f"| {samples} |" in md
+    bad = verify_overview(md.replace(f"| {samples} |", "| 1234 |"), [teacher, learned])
+    assert len(bad) == 1 and bad[0].startswith("table bases: ") and f"train_samples printed 1234, recomputed {samples}" in bad[0]
     assert {r["base_policy"] for r in real_robot_rows([teacher, learned])} == {"scripted teacher", "learned mlp (5.9 M)"}
     st = {f["benchmark"]: f for f in findings([ch]) if f["finding"].startswith("real-robot")}
     assert st["so101 (OOD, scripted teacher)"]["status"] == REPRODUCED      # 9/10 vs 9/10 kept
@@ -150,6 +155,7 @@ def test_a_learned_base_below_half_is_reported_not_used_for_retention():
     (row,) = base_rows([chain(bench=LEARNED, spec=weak)])
     assert row["retention_claims"] == "not used: static below 50 %" and row["vla_only_by_suite"] == "static 8/20"
     assert row["base_policy"] == "learned mlp (5.9 M)"
+    assert row["train_samples"] == 782 * 60          # examples x epochs: the training's deterministic cost
     assert chain_label("", LEARNED).endswith("learned base")
 
 
