@@ -1,26 +1,27 @@
 """`base` stage: the chain's learned base policy (ulap/learned), when collect.policy = "learned".
 
 Scripted-teacher demonstrations on `base.demo_set` initial states (MCAP per episode, as `collect` writes
-them), their features from the base's own frozen encoder (base.encoder / grid / backend), and behaviour cloning of the
-ACT-style base on the successful ones. Any other collect.policy writes only base.json
+them), their features from the base's own frozen encoder (base.encoder / grid / backend; float16
+safetensors as `encode` writes them), and behaviour cloning of the base on the successful ones, in a
+worker that reads those files. Any other collect.policy writes only base.json
 {"enabled": false}: the chain's VLA is a scripted teacher or a remote server.
 """
 from __future__ import annotations
 
 import json
 import math
-import sys
-import time
 
 import numpy as np
 
-from ulap.io.tables import COLLECT_EPISODES, write_csv
+from safetensors.numpy import save_file
+
+from ulap.io.tables import COLLECT_EPISODES, FEATURES, write_csv
 from ulap.jobs.collect import collect_episode
 from ulap.jobs.encode import encode_episode
+from ulap.jobs.train import train_base_job
 from ulap.learned.config import BaseTrainSettings, act_baseline_width
-from ulap.learned.train import CURVE_COLUMNS, FORMAT, META, load_base, save_base, train_base
+from ulap.learned.train import CURVE_COLUMNS, FORMAT, META, load_base, save_base
 from ulap.training.checkpoint import selected_row
-from ulap.training.dataset import build_examples, compute_stats
 
 from stages.rollouts import by_task, episode_items, teacher_suites, write_episodes
 
@@ -49,37 +50,35 @@ def run(ctx):
     feats = ctx.map(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
                                       "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
                     desc="demonstration features")
-    index = {t: i for i, t in enumerate(tasks)}
-    episodes = [dict(f, task_index=index[r["task"]], episode_id=r["init_id"], success=True) for r, f in zip(ok, feats)]
+    feature_rows = []
     for r, f in zip(ok, feats):
         ctx.check(f"frames of {r['init_id']}", r["frames"], len(f["frame_steps"]))
-    ex = build_examples(episodes, base["chunk"], base["stride"], pad_history=True)
-    del feats, episodes
+        rel = r["file"].replace("demos/", "demo_features/", 1).replace(".mcap", ".safetensors")
+        save_file(f, str(ctx.output(rel)))
+        feature_rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(f["frame_steps"]),
+                             "steps": len(f["actions"])})
+    del feats
+    FEATURES.write(ctx.output("demo_features.csv"), feature_rows)
     settings = BaseTrainSettings(epochs=base["epochs"], batch_size=base["batch_size"], lr=base["lr"],
                                  weight_decay=base["weight_decay"], kl_weight=base["kl_weight"], seed=base["seed"],
                                  threads=base["threads"], max_train_examples=base["max_train_examples"])
-
-    def progress(row):
-        print(f"[base] epoch {row['epoch']}/{row['epochs']} train l1 {row['train_l1']:.4f} val l1 {row['val_l1']:.4f} "
-              f"({row['seconds']:.0f} s) selected {row['selected_epoch']}", file=sys.stderr, flush=True)
-
-    t0 = time.perf_counter()
-    trained = train_base(ex, base["architecture"], base["size"], settings, tasks, progress=progress)
-    part = trained.partition
-    seconds = time.perf_counter() - t0
+    # behaviour cloning in a worker, from the feature files: the examples never enter this process
+    (res,) = ctx.map(train_base_job, [{"feature_dir": str(ctx.out), "rows": feature_rows, "tasks": tasks,
+                                       "chunk": base["chunk"], "stride": base["stride"], "architecture": base["architecture"],
+                                       "size": base["size"], "settings": settings.to_dict()}], desc="base training")
+    trained = res["trained"]
     save_base(ctx.out, trained, encoder=dict(enc), benchmark=bench["name"],
               extra={"demos_per_task": base["demos"], "demo_set": base["demo_set"], "size": base["size"],
                      "stride": base["stride"],
                      "train_settings": settings.to_dict()})
     cols = [c for c in CURVE_COLUMNS if c != "seconds"]
     write_csv(ctx.output("curves.csv"), cols, [{c: r[c] for c in cols} for r in trained.curves])
-    ctx.output("timing.json").write_text(json.dumps({"train_seconds": seconds, "epoch_seconds":
+    ctx.output("timing.json").write_text(json.dumps({"train_seconds": res["seconds"], "epoch_seconds":
                                                      [r["seconds"] for r in trained.curves]}, indent=1) + "\n")
     ctx.mark_volatile("timing.json")
 
     again = load_base(ctx.out)
-    ctx.check("base stats from the training partition", compute_stats(ex, part.train).to_dict(),
-              again.trained.stats.to_dict())
+    ctx.check("base stats from the training partition", res["stats"], again.trained.stats.to_dict())
     best = selected_row(trained.curves, "val_l1")
     ctx.check("base selected epoch = argmin validation L1", best["epoch"], again.trained.selected_epoch)
     if base["architecture"] == "act" and base["size"] != "tiny":
@@ -90,8 +89,8 @@ def run(ctx):
     ctx.count("parameters", again.parameters())
     ctx.count("chunk", again.chunk)
     ctx.count("demonstrations/successful", len(ok))
-    ctx.count("examples/train", int(len(ex.rows(part.train))))
-    ctx.count("examples/val", int(len(ex.rows(part.val))))
+    ctx.count("examples/train", res["examples"]["train"])
+    ctx.count("examples/val", res["examples"]["val"])
     ctx.count("selected_epoch", again.trained.selected_epoch)
     ctx.count("val_l1", best["val_l1"] if math.isfinite(best["val_l1"]) else None)
     ctx.count("frames", int(np.sum([r["frames"] for r in ok])) if ok else 0)

@@ -41,13 +41,14 @@ def run(ctx):
     act_item = ({"act_dir": str(act.path), "encoder": {"name": enc["encoder"], "grid": enc["grid"],
                                                        "backend": enc["backend"], "theia_path": enc["theia_path"]}}
                 if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
-    measured = measure({**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+    # in a worker: the simulator, the encoders and the predictors it builds never enter this process
+    (measured,) = ctx.map(measure, [{**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
                         "history_length": info.horizon,   # train.horizon
                         "policy": base_policy(ctx), "train_dir": str(ctx.input("train").path),
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
                         "task_index": info.task_index(init["task"]),
                         "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],
-                                   "calls_per_block": p["calls_per_block"]}})
+                                   "calls_per_block": p["calls_per_block"]}}], desc="latencies")
     ctx.output("measured.json").write_text(json.dumps(measured, indent=1, sort_keys=True) + "\n")
     out, used = [], {}
     for name in p["profiles"]:

@@ -1,18 +1,22 @@
-"""Training jobs for the `train` stage: examples from cached features, one ensemble member per job,
-and the embeddings that calibrate the App. D risk score."""
+"""Training jobs: for the `train` stage, examples from cached features, one ensemble member per job, and
+the embeddings that calibrate the App. D risk score; for the `base` stage, the learned base's behaviour
+cloning."""
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import load_file
 
 from ulap.control.risk import EmbeddingRisk
+from ulap.learned.config import BaseTrainSettings
+from ulap.learned.train import train_base
 from ulap.predictor.device import torch_threads
 from ulap.predictor.ensemble import Ensemble
 from ulap.predictor.model import ULAPConfig
-from ulap.training.dataset import Partition, build_examples
+from ulap.training.dataset import Partition, build_examples, compute_stats
 from ulap.training.trainer import TrainConfig, train_member
 
 
@@ -94,3 +98,25 @@ def fit_risk_bank(member, ex, partition: Partition, tasks: list[str], k: int = 3
         return None, 0
     k_nn = min([k] + [len(v) for v in bank.values()])  # paper: k = 32; smaller only for tiny profiles
     return EmbeddingRisk().fit(bank, calib, k=k_nn), k_nn
+
+
+def train_base_job(job: dict) -> dict:
+    """Behaviour-clone a chain's learned base (ulap/learned) on the demonstration features under
+    job["feature_dir"] (FEATURES rows job["rows"]), in a worker; returns the trained base, the time its
+    training took, and the example counts and training-partition statistics recomputed from the
+    examples (what the stage checks against the saved checkpoint)."""
+    episodes = load_feature_episodes(job["feature_dir"], job["rows"], job["tasks"])
+    ex = build_examples(episodes, job["chunk"], job["stride"], pad_history=True)
+    del episodes
+    settings = BaseTrainSettings(**job["settings"])
+
+    def progress(row):
+        print(f"[base] epoch {row['epoch']}/{row['epochs']} train l1 {row['train_l1']:.4f} val l1 {row['val_l1']:.4f} "
+              f"({row['seconds']:.0f} s) selected {row['selected_epoch']}", file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    trained = train_base(ex, job["architecture"], job["size"], settings, job["tasks"], progress=progress)
+    seconds = time.perf_counter() - t0
+    part = trained.partition
+    return {"trained": trained, "seconds": seconds, "stats": compute_stats(ex, part.train).to_dict(),
+            "examples": {"train": int(len(ex.rows(part.train))), "val": int(len(ex.rows(part.val)))}}
