@@ -52,3 +52,21 @@ def test_smoke_with_one_and_two_workers_gives_identical_keys_and_bytes(tmp_path)
         diff = sorted(rel for rel in set(a[stage]["files"]) | set(b[stage]["files"])
                       if a[stage]["files"].get(rel) != b[stage]["files"].get(rel))
         assert not diff, f"{stage}: non-volatile files differ: {diff[:5]}"
+
+
+@pytest.mark.slow
+def test_smoke_chain_on_ray_gives_identical_keys_and_bytes(tmp_path):
+    """The base chain up to `evaluate` (collect, audit, encode, train, act, evaluate) on Ray's local cluster
+    reproduces the keys and non-volatile bytes of the local-worker store."""
+    reference = os.environ.get("ULAP_SMOKE_REFERENCE")
+    if reference and Path(reference).is_dir():
+        ref_store = Path(reference)
+    else:
+        ref_store = tmp_path / "local" / "artifacts"
+        build(ref_store, tmp_path / "local" / "reports", "evaluate", "--workers", "2")
+    build(tmp_path / "ray" / "artifacts", tmp_path / "ray" / "reports", "evaluate", "--executor", "ray", "--workers", "2")
+    ref, ray = artifacts(ref_store), artifacts(tmp_path / "ray" / "artifacts")
+    assert {"collect", "encode", "train", "evaluate"} <= set(ray)
+    for stage in ray:
+        assert ray[stage]["key"] == ref[stage]["key"], f"{stage}: keys differ on Ray"
+        assert ray[stage]["files"] == ref[stage]["files"], f"{stage}: non-volatile files differ on Ray"

@@ -109,16 +109,20 @@ class ULAPConfig:
             raise ModelConfigError(f"{where}: {exc}") from None
 
 
-class _MaskMul(torch.autograd.Function):
+class _Drop(torch.autograd.Function):
+    """Inverted dropout with a given boolean `dropped` mask: x * scale, zero where dropped. Only the
+    1-byte mask is kept for the backward pass (a float mask would hold 4 bytes per activation)."""
+
     @staticmethod
-    def forward(ctx, x, mask):
-        ctx.save_for_backward(mask)
-        return x * mask
+    def forward(ctx, x, dropped, scale: float):
+        ctx.save_for_backward(dropped)
+        ctx.scale = scale
+        return (x * scale).masked_fill_(dropped, 0.0)
 
     @staticmethod
     def backward(ctx, grad):
-        (mask,) = ctx.saved_tensors
-        return grad * mask, None
+        (dropped,) = ctx.saved_tensors
+        return (grad * ctx.scale).masked_fill_(dropped, 0.0), None, None
 
 
 class Dropping(nn.Module):
@@ -138,8 +142,7 @@ class Dropping(nn.Module):
             return F.dropout(x, self.p, True)
         k = round(self.p * 2 ** 32)
         bits = torch.from_numpy(self.rng.integers(-2 ** 31, 2 ** 31, size=tuple(x.shape), dtype=np.int32))
-        mask = torch.where(bits >= k - 2 ** 31, 1.0 / (1.0 - k / 2 ** 32), 0.0)
-        return _MaskMul.apply(x, mask)
+        return _Drop.apply(x, bits < k - 2 ** 31, 1.0 / (1.0 - k / 2 ** 32))
 
 
 class Block(Dropping):

@@ -1,0 +1,90 @@
+"""Each stage module, called directly (not through the engine) on the inputs and parameters recorded in a
+smoke store, writes the same non-volatile bytes and the same counts as the artifact the engine built.
+
+The store is ULAP_SMOKE_REFERENCE (.ci/run builds it) or, without one, the smoke base chain built here.
+Items run in this process, one after another, so a module whose output depended on the executor, the
+worker count or anything outside its recorded inputs and parameters would fail here."""
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.params import params_view
+from pipeline.stage import Context, InputArtifact, ManifestGuard
+
+ROOT = Path(__file__).resolve().parents[2]
+# every stage but the gathering ones (report, variants: their inputs are every chain's) and the slow
+# closed-loop ones (collect, evaluate), which the determinism tests rebuild end to end
+STAGES = ["base", "audit", "encode", "train", "act", "replay", "plan", "costs", "figures", "claims"]
+CASES = [(s, "") for s in STAGES] + [("base", "robosuite_learned")]   # (stage, chain): a learned base too
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    reference = os.environ.get("ULAP_SMOKE_REFERENCE")
+    if reference and Path(reference).is_dir():
+        return Path(reference)
+    root = tmp_path_factory.mktemp("smoke")
+    env = dict(os.environ, ULAP_ARTIFACTS=str(root / "artifacts"), ULAP_REPORTS=str(root / "reports"), MUJOCO_GL="egl")
+    proc = subprocess.run([sys.executable, "-m", "stages.cli", "run", "--manifest", "smoke", "figures", "claims", "plan"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=2400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return root / "artifacts"
+
+
+def _meta(store: Path, stage: str, key: str) -> dict:
+    return json.loads((store / stage / key[:16] / "manifest.json").read_text())
+
+
+def _input(store: Path, label: str, key: str) -> InputArtifact:
+    meta = _meta(store, label, key)
+    volatile = frozenset(meta.get("volatile", ()))
+    return InputArtifact(stage=label, key=key, path=store / label / key[:16],
+                         files={rel: o["sha256"] for rel, o in meta["outputs"].items() if rel not in volatile},
+                         counts=meta["counts"], volatile=volatile)
+
+
+class _Named:
+    def __init__(self, name: str):
+        self.name = name
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage,chain", CASES)
+def test_stage_module_reproduces_its_artifact(stage, chain, store, tmp_path):
+    from stages.app import STAGES as DAG
+
+    spec = next(s for s in DAG if s.name == stage)
+    latest = store / stage / (f"latest-smoke@{chain}.json" if chain else "latest-smoke.json")
+    meta = _meta(store, stage, json.loads(latest.read_text())["key"])
+    inputs = {label: _input(store, label, key) for label, key in meta["input_keys"].items()}
+    out = tmp_path / "out"
+    out.mkdir()
+    ctx = Context(stage=stage, out=out, params=params_view(meta["parts"]["params"], stage),
+                  manifest=ManifestGuard(_Named(meta["manifest"]), stage, spec.reads_manifest_name),
+                  inputs=inputs, mapper=lambda fn, items, desc: [fn(i) for i in items], key=meta["key"], root=ROOT,
+                  variant=meta.get("variant", ""), declared=(*spec.outputs, *spec.optional_outputs))
+    module, _, function = spec.run.partition(":")
+    getattr(importlib.import_module(module), function)(ctx)
+
+    volatile = set(meta.get("volatile", ()))
+    assert sorted(ctx.volatile) == sorted(volatile)
+    want = {rel: o["sha256"] for rel, o in meta["outputs"].items() if rel not in volatile}
+    got = {p.relative_to(out).as_posix(): _sha(p) for p in sorted(out.rglob("*")) if p.is_file()
+           and p.relative_to(out).as_posix() not in volatile}
+    assert sorted(got) == sorted(want), f"{stage}: files differ: {sorted(set(got) ^ set(want))[:5]}"
+    differ = [rel for rel in want if got[rel] != want[rel]]
+    assert not differ, f"{stage}: bytes differ: {differ[:5]}"
+    if stage != "costs":   # costs' counts include this machine's latencies (its volatile measurement)
+        assert ctx.counts == meta["counts"]
