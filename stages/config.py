@@ -1,7 +1,7 @@
 """The manifest schema (one registry of typed, frozen settings; unknown keys rejected)."""
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args, get_origin
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -14,9 +14,23 @@ from ulap.sim.disturbances import Disturbances
 from ulap.sim.robosuite_tasks import task_spec
 
 
+def _numeric_kind(ann) -> bool:
+    args = [a for a in get_args(ann) if a is not type(None)] if get_origin(ann) is not None else [ann]
+    return len(args) == 1 and args[0] in (int, float)
+
+
 class Section(BaseModel):
     # every number of a manifest is finite: nan and inf pass no range check (`lr = inf` would train nothing)
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_numbers(cls, v, info):
+        """TOML `true` is no count or rate (pydantic would read it as 1)."""
+        if isinstance(v, bool) and info.field_name in cls.model_fields and \
+                _numeric_kind(cls.model_fields[info.field_name].annotation):
+            raise ValueError(f"expected a number, got the boolean {str(v).lower()}")
+        return v
 
 
 def _known_task(name: str) -> str:
