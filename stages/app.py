@@ -113,7 +113,7 @@ STAGES = [
           data_paths=encoder_weights, outputs=("features.csv",), optional_outputs=("features/*.safetensors",),
           description="frozen encoder features of every recorded frame (float16)"),
     Stage("train", "stages.train:run", deps=("encode",),
-          params=("benchmark.tasks", "benchmark.chunk_length", "benchmark.stride") + ENCODER + ("train",),
+          params=("benchmark.name", "benchmark.tasks", "benchmark.chunk_length", "benchmark.stride") + ENCODER + ("train",),
           outputs=("train.json", "curves.csv", "members/*"), optional_outputs=("risk.json", "risk.safetensors"),
           description="ULAP ensemble members + embedding-risk bank"),
     Stage("act", "stages.act:run", deps=("encode",),

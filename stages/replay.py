@@ -11,7 +11,7 @@ from ulap.analysis.offline.replay import fit_signal_cdfs, replay_compare
 from ulap.analysis.offline.trajectories import trajectory
 from ulap.io.episodes import read_episode
 from ulap.io.tables import COLLECT_EPISODES, FEATURES, REPLAY, REPLAY_DETAILS
-from ulap.jobs.collect import action_layout
+from ulap.jobs.envs import action_layout
 from ulap.jobs.evaluate import risk_model
 from ulap.training.artifact import TrainInfo
 from ulap.training.checkpoint import load_member

@@ -9,6 +9,7 @@ from safetensors.numpy import save_file
 
 from ulap.io.tables import FEATURES, write_csv
 from ulap.jobs.train import examples_for, train_job
+from ulap.sim.registry import get_benchmark
 from ulap.training.artifact import TrainInfo
 from ulap.training.checkpoint import TIMING_FILE, save_member, selected_row
 from ulap.training.dataset import compute_stats, member_partitions
@@ -19,6 +20,7 @@ def run(ctx):
     feats = ctx.input("encode")
     rows = FEATURES.read(feats.file("features.csv"))
     tasks = list(bench["tasks"])
+    bench_info = get_benchmark(bench["name"])
     horizon = tp["horizon"] or bench["chunk_length"]   # predicted = history length (paper App. LIBERO-Safety: 5)
     job = {"feature_dir": str(feats.path), "rows": rows, "tasks": tasks, "horizon": horizon,
            "stride": bench["stride"], "grid": enc["grid"], "model": dict(tp["model"]), **{k: tp[k] for k in
@@ -57,7 +59,8 @@ def run(ctx):
     info = TrainInfo(tasks=tasks, members=tp["members"], encoder=enc["encoder"], grid=enc["grid"],
                      encoder_kwargs={"source": enc["theia_path"]} if enc["encoder"] == "theia-tiny" and enc["theia_path"] else {},
                      horizon=horizon, examples=len(ex), risk_k=k_nn, partitions=[p.to_dict() for p in parts],
-                     selected_epochs=[r["member"].selected_epoch for r in results])
+                     selected_epochs=[r["member"].selected_epoch for r in results],
+                     instructions={t: bench_info.task(t).instruction for t in tasks})
     info.write(ctx.out)
     ctx.count("examples", len(ex))
     ctx.count("episodes", len(episode_tasks))

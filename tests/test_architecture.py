@@ -156,6 +156,23 @@ def test_no_import_circle_between_ulap_modules():
     assert find_cycle(module_graph(ROOT)) is None, find_cycle(module_graph(ROOT))
 
 
+MAX_SIBLINGS = 5
+
+
+def test_no_module_imports_from_more_than_five_sibling_subpackages():
+    """A module composing more than five other subpackages of ulap/ does several jobs: split it (e.g. the
+    worker's environments and base policies live in ulap/jobs/envs.py and policies.py, not in collect)."""
+    wide = {}
+    for mod, deps in module_graph(ROOT).items():
+        parts = mod.split(".")
+        if len(parts) < 3:
+            continue
+        siblings = {d.split(".")[1] for d in deps if len(d.split(".")) > 2 and d.split(".")[1] != parts[1]}
+        if len(siblings) > MAX_SIBLINGS:
+            wide[mod] = sorted(siblings)
+    assert not wide, wide
+
+
 def test_ulap_top_level_holds_only_subpackages():
     loose = sorted(p.name for p in (ROOT / "ulap").glob("*.py") if p.name != "__init__.py")
     assert not loose, f"modules at ulap/ top level: {loose}"

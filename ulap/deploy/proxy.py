@@ -59,7 +59,6 @@ from ulap.policies.base import PolicyMetadata, check_chunk
 from ulap.remote.client import InfrastructureError, RemotePolicy, RemotePolicyError
 from ulap.remote.groot import GrootPolicy, parse_groot_spec, served_groot_url
 from ulap.remote.server import DEFAULT_MAX_REQUEST_BYTES, PolicyServer, one_line
-from ulap.sim.robosuite_tasks import TASKS
 from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
 log = logging.getLogger("ulap.deploy.proxy")
@@ -105,6 +104,7 @@ class Predictor:
     tasks: list
     horizon: int
     members: int
+    instructions: dict = field(default_factory=dict)   # task -> instruction (train.json)
 
 
 def load_predictor(cfg: ProxyConfig) -> Predictor:
@@ -121,7 +121,7 @@ def load_predictor(cfg: ProxyConfig) -> Predictor:
     c = local.ensemble.config
     if c.num_views != 2:
         raise ValueError(f"predictor uses {c.num_views} views; the proxy sends the primary and wrist views")
-    return Predictor(local, risk, list(info.tasks), int(c.horizon), members)
+    return Predictor(local, risk, list(info.tasks), int(c.horizon), members, dict(info.instructions))
 
 
 # ---- per-connection statistics -----------------------------------------------------------------
@@ -272,6 +272,7 @@ class ProxyServer(PolicyServer):
         self.stats = ProxyStats()
         self.local = self.risk = None
         self.tasks: list = []
+        self.instructions: dict = {}
         self.predictor_error: str | None = None
         self.members = 0
         if cfg.predictor is None:
@@ -280,6 +281,7 @@ class ProxyServer(PolicyServer):
             try:
                 pred = load_predictor(cfg)
                 self.local, self.risk, self.tasks, self.members = pred.local, pred.risk, pred.tasks, pred.members
+                self.instructions = pred.instructions
                 self.history_length = pred.horizon
             except Exception as exc:   # degrade to VLA-only (the robot keeps working)
                 self.predictor_error = one_line(exc)
@@ -357,7 +359,7 @@ class ProxyServer(PolicyServer):
         if name in self.tasks:
             return name, self.tasks.index(name)
 
-        by_prompt = [t for t in self.tasks if t in TASKS and TASKS[t].instruction == name]
+        by_prompt = [t for t in self.tasks if self.instructions.get(t) == name]
         if len(by_prompt) == 1:
             return by_prompt[0], self.tasks.index(by_prompt[0])
         if len(self.tasks) == 1:

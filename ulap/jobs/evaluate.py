@@ -5,7 +5,7 @@ actually executed (paper §3). Controllers come from the family registry of
 `ulap.control.controllers` (the baselines register theirs on import).
 
 Benchmarks: an item's `benchmark` (default: its initial-state record's, else "robosuite") and
-`disturbances` pick the env as in the collect worker (ulap/jobs/collect.py env_for); the env's
+`disturbances` pick the env as in the collect worker (ulap/jobs/envs.py env_for); the env's
 action layout reaches the local path (bounds, gripper dims) and the controllers (EpisodeSetup.action).
 """
 from __future__ import annotations
@@ -25,12 +25,11 @@ from ulap.control.risk import EmbeddingRisk
 from ulap.control.rollout import run_episode
 from ulap.io.episodes import episode_bytes
 from ulap.jobs.cache import cached
-from ulap.jobs.collect import INFRA_RETRIES, benchmark_metadata, build_policy, env_for, task_info
 from ulap.jobs.encode import encoder_for
+from ulap.jobs.envs import benchmark_metadata, env_for, record_benchmark, reset_to_record, task_info
+from ulap.jobs.policies import INFRA_RETRIES, InfrastructureError, build_policy
 from ulap.predictor.device import torch_threads
 from ulap.predictor.local_path import LocalPredictor
-from ulap.remote.client import InfrastructureError
-from ulap.sim.initial_states import record_benchmark, reset_to_record
 from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
 __all__ = ["Condition", "EvalResources", "EvalSpec", "evaluate_episode", "evaluation_items", "grid_conditions",

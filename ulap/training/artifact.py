@@ -25,8 +25,9 @@ RISK_META, RISK_ARRAYS = "risk.json", "risk.safetensors"
 
 @dataclass(frozen=True)
 class TrainInfo:
-    """train.json: the tasks (predictor task index = position), members, the frozen encoder the features
-    came from, the predictor's history horizon, and the split and selection of each member."""
+    """train.json: the tasks (predictor task index = position) and their instructions (what a client's
+    prompt names; empty in artifacts written before they were recorded), members, the frozen encoder the
+    features came from, the predictor's history horizon, and the split and selection of each member."""
     tasks: list
     members: int
     encoder: str
@@ -37,6 +38,7 @@ class TrainInfo:
     risk_k: int | None = None
     partitions: list = field(default_factory=list)
     selected_epochs: list = field(default_factory=list)
+    instructions: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -341,7 +341,7 @@ class OpenpiPolicy:
 @pytest.mark.parametrize("executed", [16, 8])
 def test_closed_loop_through_proxy_equals_in_process(train_dir, executed):
     from ulap.control.rollout import PolicyController, run_episode
-    from ulap.jobs.collect import env_for
+    from ulap.jobs.envs import env_for
     from ulap.jobs.evaluate import evaluate_episode
     from ulap.policies.robosuite_teacher import Teacher
     from ulap.sim.initial_states import make_initial_states
@@ -372,3 +372,16 @@ def test_closed_loop_through_proxy_equals_in_process(train_dir, executed):
                                                                local["decisions"])
             assert [c for c in proxy.stats_snapshot()["connections"] if c["episodes"]][-1]["schedule"] == \
                 local["schedule"]
+
+
+def test_a_prompt_names_its_task_through_train_json_instructions(tmp_path):
+    """The proxy maps a client's prompt to the predictor's task by the instructions train.json records
+    (any benchmark), and a prompt no task has is a one-line error asking for --task."""
+    proxy = proxy_for("ws://127.0.0.1:9")             # no predictor: tasks are set by hand below
+    proxy.local = object()
+    proxy.tasks = ["reach-v3", "push-v3"]
+    proxy.instructions = {"reach-v3": "reach the goal", "push-v3": "push the puck to the goal"}
+    assert proxy.resolve_task("push the puck to the goal") == ("push-v3", 1)
+    assert proxy.resolve_task("reach-v3") == ("reach-v3", 0)
+    with pytest.raises(ValueError, match="pass --task"):
+        proxy.resolve_task("open the drawer")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zmq
 
-from ulap.jobs.collect import build_policy
+from ulap.jobs.policies import build_policy
 from ulap.remote import groot_wire as gw
 from ulap.remote.client import InfrastructureError, RemoteError, RemoteMismatchError
 from ulap.remote.dummy import DummyPolicy, make_dummy

@@ -1,7 +1,7 @@
 """A closed-loop evaluation with the teacher served over the wire gives exactly the in-process rows."""
 import pytest
 
-from ulap.jobs.collect import build_policy
+from ulap.jobs.policies import build_policy
 from ulap.jobs.evaluate import Condition, evaluate_episode
 from ulap.sim.initial_states import make_initial_states
 

@@ -202,7 +202,7 @@ def test_initial_state_records_every_backend():
 
 @pytest.mark.slow
 def test_env_for_keeps_simenv_for_robosuite_and_applies_disturbances():
-    from ulap.jobs.collect import action_layout, env_for
+    from ulap.jobs.envs import action_layout, env_for
     from ulap.sim.robosuite_env import SimEnv
 
     plain = env_for("robosuite", "lift", 64)

@@ -9,7 +9,8 @@ from ulap.training.checkpoint import TrainingError
 
 def test_train_info_round_trips_and_keeps_the_bytes_of_a_dict_dump(tmp_path):
     info = TrainInfo(tasks=["lift", "stack"], members=2, encoder="efficientnet-lite0", grid=7, horizon=16,
-                     examples=10, risk_k=4, partitions=[{"train": [1], "val": [2], "test": [3]}], selected_epochs=[3, 4])
+                     examples=10, risk_k=4, partitions=[{"train": [1], "val": [2], "test": [3]}], selected_epochs=[3, 4],
+                     instructions={"lift": "lift the cube", "stack": "stack the cubes"})
     info.write(tmp_path)
     assert TrainInfo.read(tmp_path) == info and info.task_index("stack") == 1
     as_dict = json.dumps(info.to_dict(), indent=1, sort_keys=True) + "\n"
