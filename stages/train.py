@@ -8,11 +8,11 @@ import math
 from safetensors.numpy import save_file
 
 from ulap.io.tables import FEATURES, write_csv
-from ulap.jobs.train import examples_for, train_job
+from ulap.jobs.train import train_job
 from ulap.sim.registry import get_benchmark
 from ulap.training.artifact import TrainInfo
-from ulap.training.checkpoint import TIMING_FILE, save_member, selected_row
-from ulap.training.dataset import compute_stats, member_partitions
+from ulap.training.checkpoint import TIMING_FILE, load_member, save_member, selected_row
+from ulap.training.dataset import member_partitions
 
 
 def run(ctx):
@@ -25,8 +25,8 @@ def run(ctx):
     job = {"feature_dir": str(feats.path), "rows": rows, "tasks": tasks, "horizon": horizon,
            "stride": bench["stride"], "grid": enc["grid"], "model": dict(tp["model"]), **{k: tp[k] for k in
            ("epochs", "warmup_epochs", "batch_size", "lr", "weight_decay", "seed", "threads")}}
-    ex = examples_for(job)
-    episode_tasks = {eid: t for eid, t in zip(ex.episode_ids, ex.episode_tasks)}
+    # the episodes and their tasks from the features table (the examples themselves stay in the workers)
+    episode_tasks = {r["init_id"]: tasks.index(r["task"]) for r in rows}
     parts = member_partitions(episode_tasks, tp["split_seed"], list(range(tp["members"])))
     # member 0 also fits the App. D embedding-risk bank (its training embeddings per task, CDF calibrated
     # on validation), in its worker
@@ -38,9 +38,11 @@ def run(ctx):
         save_member(ctx.output(f"members/{k}"), m)
         ctx.mark_volatile(f"members/{k}/{TIMING_FILE}")
         curves += [dict(row, member=k) for row in m.curves]
-        # normalization statistics come from the member's own training partition only (App. B)
-        again = compute_stats(ex, parts[k].train)
-        ctx.check(f"member {k} stats from its training partition", again.to_dict(), m.stats.to_dict())
+        # normalization statistics come from the member's own training partition only (App. B), recomputed
+        # by the worker from its examples
+        saved = load_member(ctx.output(f"members/{k}"))
+        ctx.check(f"member {k} stats from its training partition", res["stats"], saved.stats.to_dict())
+        ctx.check(f"member {k} examples", results[0]["examples"], res["examples"])
         ctx.check(f"member {k} test split fixed", sorted(parts[0].test), sorted(parts[k].test))
         ctx.check(f"member {k} partition sizes", [len(parts[0].train), len(parts[0].val)],
                   [len(parts[k].train), len(parts[k].val)])
@@ -58,9 +60,9 @@ def run(ctx):
         ctx.output("risk.json").write_text(json.dumps(meta, sort_keys=True) + "\n")
     info = TrainInfo(tasks=tasks, members=tp["members"], encoder=enc["encoder"], grid=enc["grid"],
                      encoder_kwargs={"source": enc["theia_path"]} if enc["encoder"] == "theia-tiny" and enc["theia_path"] else {},
-                     horizon=horizon, examples=len(ex), risk_k=k_nn, partitions=[p.to_dict() for p in parts],
+                     horizon=horizon, examples=results[0]["examples"], risk_k=k_nn, partitions=[p.to_dict() for p in parts],
                      selected_epochs=[r["member"].selected_epoch for r in results],
                      instructions={t: bench_info.task(t).instruction for t in tasks})
     info.write(ctx.out)
-    ctx.count("examples", len(ex))
+    ctx.count("examples", results[0]["examples"])
     ctx.count("episodes", len(episode_tasks))

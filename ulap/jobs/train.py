@@ -63,7 +63,7 @@ def train_job(job: dict) -> dict:
               f"selected {row['selected_epoch']})", file=sys.stderr, flush=True)
 
     member = train_member(ex, part, model_config(job, ex), tc, progress=progress)
-    out = {"member": member, "examples": len(ex)}
+    out = {"member": member, "examples": len(ex), "stats": compute_stats(ex, part.train).to_dict()}
     if job.get("risk_bank"):
         with torch_threads(tc.threads):
             risk, k_nn = fit_risk_bank(member, ex, part, job["tasks"])
