@@ -28,6 +28,8 @@ def test_risk_on_the_ensemble_is_its_own_family():
 
 
 def test_default_and_smoke_manifests_run_the_risk_aware_scheduler():
-    for name in ("default", "smoke"):
-        ev = tomllib.loads((REPO / "manifests" / f"{name}.toml").read_text())["evaluate"]
-        assert ev.get("risk_aware") is True, name
+    """default runs it on the robosuite learned base (paper App. D), smoke on its base chain."""
+    default = tomllib.loads((REPO / "manifests" / "default.toml").read_text())
+    assert default["benchmarks"]["robosuite_learned"]["evaluate"].get("risk_aware") is True
+    smoke = tomllib.loads((REPO / "manifests" / "smoke.toml").read_text())
+    assert smoke["evaluate"].get("risk_aware") is True
