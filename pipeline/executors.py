@@ -150,9 +150,7 @@ class Executor:
         call = Scoped(fn, self._scope, self.release)
         if self.kind == "ray":
             return self._map_ray(call, items, progress)
-        # with one worker, items run here; with more, even a single item goes to a worker, so what it builds
-        # (a training run, a simulator for a latency measurement) never enters the stage's process
-        if self.workers == 1:
+        if self.workers == 1 or len(items) == 1:
             out = []
             for item in items:
                 out.append(self._record(call(item)))

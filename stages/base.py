@@ -2,8 +2,8 @@
 
 Scripted-teacher demonstrations on `base.demo_set` initial states (MCAP per episode, as `collect` writes
 them), their features from the base's own frozen encoder (base.encoder / grid / backend; float16
-safetensors as `encode` writes them), and behaviour cloning of the base on the successful ones, in a
-worker that reads those files. Any other collect.policy writes only base.json
+safetensors as `encode` writes them), and behaviour cloning of the base on the successful ones, as a job
+that reads those files (the executor's: in process for a single item). Any other collect.policy writes only base.json
 {"enabled": false}: the chain's VLA is a scripted teacher or a remote server.
 """
 from __future__ import annotations
@@ -62,7 +62,7 @@ def run(ctx):
     settings = BaseTrainSettings(epochs=base["epochs"], batch_size=base["batch_size"], lr=base["lr"],
                                  weight_decay=base["weight_decay"], kl_weight=base["kl_weight"], seed=base["seed"],
                                  threads=base["threads"], max_train_examples=base["max_train_examples"])
-    # behaviour cloning in a worker, from the feature files: the examples never enter this process
+    # behaviour cloning as one job reading the feature files (the stage holds no examples itself)
     (res,) = ctx.map(train_base_job, [{"feature_dir": str(ctx.out), "rows": feature_rows, "tasks": tasks,
                                        "chunk": base["chunk"], "stride": base["stride"], "architecture": base["architecture"],
                                        "size": base["size"], "settings": settings.to_dict()}], desc="base training")

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "523c4f411f56927d5e2ffeea379d660a93cc610af047fe960375895ad076fe39")
+PINNED = (3, "060fc7374ba54607c0fc6dc2271d437343c25074a54e1d9e07828d69312c3899")
 
 
 def shaping_hash() -> str:

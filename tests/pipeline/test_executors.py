@@ -28,19 +28,6 @@ def test_workers_stay_warm_across_map_calls():
     assert {p for _, p in second} <= {p for _, p in first} and os.getpid() not in {p for _, p in first}
 
 
-def test_a_single_item_runs_in_a_worker_unless_there_is_only_one():
-    """What one item builds (a stage's training run, a latency measurement's simulator) stays out of the
-    stage's process when there are workers; with --workers 1 everything runs in process."""
-    two, one = Executor("local", 2), Executor("local", 1)
-    try:
-        [(_, pid2)] = two.map(pid_of, [0])
-        [(_, pid1)] = one.map(pid_of, [0])
-    finally:
-        two.close()
-        one.close()
-    assert pid2 != os.getpid() and pid1 == os.getpid()
-
-
 def test_a_failure_closes_the_pool_and_the_next_map_works():
     ex = Executor("local", 2)
     try:
