@@ -36,8 +36,6 @@ def artifacts(store: Path) -> dict[str, dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known, open: figures@metaworld's key differs between 1- and 2-worker smoke "
-                   "stores since the session that added MetaWorld's learned chain (measured twice); cause not found")
 def test_smoke_with_one_and_two_workers_gives_identical_keys_and_bytes(tmp_path):
     reference = os.environ.get("ULAP_SMOKE_REFERENCE")
     if reference and Path(reference).is_dir():

@@ -56,29 +56,6 @@ class _Named:
         self.name = name
 
 
-# replay's ULAP passes, called in a fresh process, agree with the engine-built artifact to ~1e-8 relative but
-# not always bit for bit (a float32 rounding difference from the process's state, not found yet): its tables
-# are compared as numbers here; the 1- vs 2-worker store comparison still holds it to the byte
-NUMERIC_ONLY = {"replay"}
-
-
-def _assert_csv_close(got: Path, want: Path, where: str, rel: float = 1e-6) -> None:
-    import csv
-    import math
-
-    a, b = list(csv.DictReader(open(got))), list(csv.DictReader(open(want)))
-    assert len(a) == len(b) and (not a or a[0].keys() == b[0].keys()), f"{where}: rows or columns differ"
-    for x, y in zip(a, b):
-        for k in x:
-            try:
-                fx, fy = float(x[k]), float(y[k])
-            except ValueError:
-                assert x[k] == y[k], f"{where}: {k} {x[k]!r} != {y[k]!r}"
-                continue
-            assert (math.isnan(fx) and math.isnan(fy)) or math.isclose(fx, fy, rel_tol=rel, abs_tol=1e-9), \
-                f"{where}: {k} {fx} != {fy}"
-
-
 def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -108,15 +85,6 @@ def test_stage_module_reproduces_its_artifact(stage, chain, store, tmp_path):
            and p.relative_to(out).as_posix() not in volatile}
     assert sorted(got) == sorted(want), f"{stage}: files differ: {sorted(set(got) ^ set(want))[:5]}"
     differ = [rel for rel in want if got[rel] != want[rel]]
-    if stage in NUMERIC_ONLY:
-        for rel in differ:
-            _assert_csv_close(out / rel, store / stage / meta["key"][:16] / rel, f"{stage}/{rel}")
-    else:
-        assert not differ, f"{stage}: bytes differ: {differ[:5]}"
-    if stage in NUMERIC_ONLY:
-        assert ctx.counts.keys() == meta["counts"].keys()
-        for k, v in ctx.counts.items():
-            want_v = meta["counts"][k]
-            assert v == want_v or (isinstance(v, float) and abs(v - want_v) <= 1e-6 * max(1.0, abs(want_v))), k
-    elif stage != "costs":   # costs' counts include this machine's latencies (its volatile measurement)
+    assert not differ, f"{stage}: bytes differ: {differ[:5]}"
+    if stage != "costs":   # costs' counts include this machine's latencies (its volatile measurement)
         assert ctx.counts == meta["counts"]

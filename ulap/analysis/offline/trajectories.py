@@ -10,6 +10,7 @@ import numpy as np
 
 from ulap.analysis.offline.replay import ReplayTrajectory
 from ulap.analysis.offline.signals import action_change_series, image_change_series
+from ulap.predictor.device import torch_threads
 from ulap.predictor.ensemble import Ensemble
 
 
@@ -40,7 +41,10 @@ def trajectory(features: dict, actions: np.ndarray, task: str, task_index: int, 
         history[d, horizon - len(past):] = past
     feats = features["features"][idx].astype(np.float32)
     ens = Ensemble([member], binarize=True, **({"layout": layout} if layout is not None else {}))
-    pred, emb = ens.predict(feats, features["state"][idx], history, np.full(len(bounds), task_index))
+    # one intra-op thread: at two, torch's CPU kernels give results that depend on the input buffers'
+    # alignment (measured ~4e-7 apart), i.e. on the process's heap history, not only on the inputs
+    with torch_threads(1):
+        pred, emb = ens.predict(feats, features["state"][idx], history, np.full(len(bounds), task_index))
     std = np.asarray(member.stats.action_std, np.float64)
     signals = {"image_change": image_change_series(feats),
                "action_change": action_change_series(teacher, pred, std, steps),
