@@ -2,8 +2,19 @@
 (`GrootServer`), both over ZeroMQ REQ/REP; the protocol and the key mapping are in groot_wire.py.
 
 Policy specs (ulap/collection.py `build_policy`): `groot:tcp://HOST:PORT[?mapping=NAME|FILE&codec=..
-&timeout=S]` talks to a GR00T server; `served-groot:NAME` serves registered policy NAME from a
-loopback GrootServer thread of this process and talks to it over the wire (like `served:NAME`).
+&layout=auto|nested|flat|n1.5&probe=0|1&timeout=S&token=T]` talks to a GR00T server;
+`served-groot:NAME[?layout=..&codec=..]` serves registered policy NAME from a loopback GrootServer
+thread of this process in that layout and codec and talks to it over the wire (like `served:NAME`).
+
+Observation layout (groot_wire.py `LAYOUTS`), settled at connect, never at the first get_action:
+- our server names its layout in its ping extension;
+- a modality config whose keys carry "video." / "state." / "action." prefixes is an N1.5 server
+  (layout "n1.5": get_action's data is the observation itself, no reset endpoint);
+- otherwise an N1.6 server, plain ("nested") or sim-wrapped ("flat"), which answer the same
+  modality config: one probe get_action with blank frames (mapping `probe_image_size`) and a zero
+  state tells them apart (probe=0 skips it and trusts the layout asked for, "nested" for auto).
+A layout asked for (URL `layout=`, or the mapping's `layout`) that the server contradicts fails at
+connect in one line naming the layout that works and the option that selects it.
 
 Errors, all one line, the classes RemotePolicy uses (ulap/remote/client.py), so the evaluator
 treats both protocols alike:
@@ -11,8 +22,9 @@ treats both protocols alike:
   out is stuck waiting for its reply, so it is closed and a fresh one connected), a reply that is
   not a protocol message. The evaluator re-runs such an episode.
 - `RemoteError`: the server answered {"error": ...}.
-- `RemoteMismatchError`: the server's modality config or a reply's action arrays disagree with the
-  mapping (missing key, wrong horizon, wrong width); the message names the field.
+- `RemoteMismatchError`: the server's modality config, observation layout or a reply's action
+  arrays disagree with the mapping (missing key, wrong horizon, wrong width); the message names
+  the field.
 
 Retries (bounded) only when re-sending cannot change the result: a request that never left (the
 socket had no peer within the send timeout), and ping / get_modality_config / reset always; a
@@ -20,8 +32,10 @@ get_action only for a server without per-episode state, or with no action since 
 A receive timeout is never retried (the server may still be working on it).
 
 Our extension, ignored by GR00T servers: our server's ping reply carries {"ulap": {"protocol",
-"metadata", "dims"}}; a client that sees it sends {"ulap": {"task", "privileged"}} with each
-observation (the scripted teachers need simulator state) and reset options {"task", "seed"}.
+"metadata", "dims", "layout"}}; a client that sees it sends {"ulap": {"task", "privileged"}} with each
+observation (the scripted teachers need simulator state) and reset options {"task", "seed"}; where
+the server has no reset endpoint (layout "n1.5") the first observation of an episode carries
+{"ulap": {"episode": {"task", "seed"}}} instead.
 """
 from __future__ import annotations
 
@@ -34,7 +48,7 @@ from typing import Callable
 import numpy as np
 import zmq
 
-from ulap.io.observation import IMAGE, PRIVILEGED, PROMPT, TASK
+from ulap.io.observation import IMAGE, PRIVILEGED, PROMPT, STATE, TASK, WRIST_IMAGE
 from ulap.policies.base import Policy, PolicyMetadata, check_chunk
 from ulap.policies.registry import make_policy
 from ulap.remote import groot_wire as gw
@@ -45,6 +59,7 @@ log = logging.getLogger("ulap.remote.groot")
 
 PROTOCOL_VERSION = 1
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+PROBE_PROMPT = "hold still"   # the connect-time probe's instruction (its frames are blank)
 
 
 def _context() -> zmq.Context:
@@ -57,7 +72,8 @@ class GrootPolicy:
     def __init__(self, url: str, *, mapping=None, codec: str = "auto", connect_timeout: float = 10.0,
                  call_timeout: float = 30.0, retries: int = 2, retry_backoff_s: float = 0.25,
                  expected_chunk_length: int | None = None, api_token: str | None = None,
-                 max_reply_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, name: str | None = None):
+                 max_reply_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, name: str | None = None,
+                 layout: str | None = None, probe: bool = True):
         if not isinstance(url, str) or not url.startswith("tcp://"):
             raise ValueError(f"GrootPolicy: url must start with tcp://, got {url!r}")
         for field, value in (("connect_timeout", connect_timeout), ("call_timeout", call_timeout)):
@@ -67,8 +83,13 @@ class GrootPolicy:
             raise ValueError(f"GrootPolicy: retries must be >= 0, got {retries}")
         if codec not in ("auto",) + gw.CODECS:
             raise ValueError(f"GrootPolicy: codec {codec!r}, expected auto or one of {gw.CODECS}")
+        if layout is not None and layout not in (gw.AUTO,) + gw.LAYOUTS:
+            raise ValueError(f"GrootPolicy: layout {layout!r}, expected auto or one of {gw.LAYOUTS}")
         self.url = url
         self.mapping = gw.load_mapping(mapping)
+        self.requested_layout = layout or self.mapping.layout
+        self.probe = bool(probe)
+        self.layout: str | None = None       # the server's observation layout, settled at connect
         self.codec = codec
         self.connect_timeout, self.call_timeout = float(connect_timeout), float(call_timeout)
         self.retries, self.retry_backoff_s = int(retries), float(retry_backoff_s)
@@ -89,7 +110,8 @@ class GrootPolicy:
 
     # ---- Policy interface ------------------------------------------------------------------
     def reset(self, task: str, seed: int) -> None:
-        """Start an episode; the server's `reset` endpoint gets options {"task", "seed"}."""
+        """Start an episode; the server's `reset` endpoint gets options {"task", "seed"} (a server
+        without one, ours, gets them with the next observation)."""
         self._episode = (str(task), int(seed))
         self._acted = False
         if self._reset_supported:
@@ -109,23 +131,30 @@ class GrootPolicy:
             extras = {"task": str(observation.get(TASK, ""))}
             if isinstance(observation.get(PRIVILEGED), dict):
                 extras[PRIVILEGED] = observation[PRIVILEGED]
+            if not self._reset_supported and not self._acted and self._episode is not None:
+                extras["episode"] = {"task": self._episode[0], "seed": self._episode[1]}
         try:
-            obs = self.mapping.observation(observation, images=images, extras=extras)
+            obs = self.mapping.observation(observation, images=images, extras=extras, layout=self.layout)
         except ValueError as exc:
             raise RemoteMismatchError(f"{self.url}: {exc}") from None
-        reply = self._call("get_action", {"observation": obs, "options": None},
+        reply = self._call("get_action", self.mapping.request_data(obs, self.layout),
                            retry_safe=not (self._ulap and self._acted))
         self._acted = True
-        action = reply[0] if isinstance(reply, list) and len(reply) == 2 else reply   # [action, info]
-        if not isinstance(action, dict):
-            self._reset_socket()
-            raise InfrastructureError(f"{self.url}: malformed get_action reply ({type(reply).__name__})")
+        action = self._action_of(reply)
         try:
-            chunk = self.mapping.chunk_from(action, self.horizon)
+            chunk = self.mapping.chunk_from(action, self.horizon, self.layout)
         except ValueError as exc:
             raise RemoteMismatchError(f"{self.url}: {exc}") from None
         self._rtt_ms.append((time.perf_counter() - start) * 1000.0)
         return np.ascontiguousarray(chunk[:self.metadata.chunk_length])
+
+    def _action_of(self, reply) -> dict:
+        """The action map of a get_action reply: [action, info] (N1.6) or the map alone (N1.5)."""
+        action = reply[0] if isinstance(reply, list) and len(reply) == 2 else reply
+        if not isinstance(action, dict):
+            self._reset_socket()
+            raise InfrastructureError(f"{self.url}: malformed get_action reply ({type(reply).__name__})")
+        return action
 
     def ping(self) -> dict:
         reply = self._call("ping", None, retry_safe=True)
@@ -193,7 +222,75 @@ class GrootPolicy:
             self.close()
             raise RemoteMismatchError(f"{self.url}: modality mismatch: {exc}") from None
         self.modality_config = config
+        try:
+            self.layout = self._resolve_layout(config)
+        except Exception:
+            self.close()
+            raise
+        if self.layout == gw.N15:   # the N1.5 service has no reset endpoint
+            self._reset_supported = False
         self.metadata = self._metadata()
+
+    def _resolve_layout(self, config: dict) -> str:
+        """The server's observation layout (module docstring), or a one-line RemoteMismatchError
+        naming what contradicts the layout asked for and the option that fixes it."""
+        want = self.requested_layout
+        announced = self.server_info.get("layout")
+        if announced is not None and announced not in gw.LAYOUTS:
+            raise RemoteMismatchError(f"{self.url}: layout mismatch: the server announces layout "
+                                      f"{announced!r}, expected one of {gw.LAYOUTS}")
+        prefixed = gw.config_prefixed(config)
+        example = (config["video"].modality_keys or config["state"].modality_keys or ["?"])[0]
+        found = announced or (gw.N15 if prefixed else None)
+        if found is None and want == gw.N15:
+            raise RemoteMismatchError(
+                f"{self.url}: layout mismatch: layout 'n1.5' was asked for, but the server's modality "
+                f"keys carry no modality prefix ({example!r}), as an Isaac-GR00T N1.6 server's; set "
+                f"layout=nested or layout=flat (or auto)")
+        if found is not None:
+            if want not in (gw.AUTO, found):
+                why = (f"the server announces layout {found!r}" if announced else
+                       f"the server's modality keys carry modality prefixes ({example!r}), as an "
+                       f"Isaac-GR00T N1.5 server's")
+                raise RemoteMismatchError(f"{self.url}: layout mismatch: layout {want!r} was asked "
+                                          f"for, but {why}; set layout={found} (or auto)")
+            return found
+        # an N1.6 server: plain and sim-wrapped answer the same modality config
+        if not self.probe:
+            return gw.NESTED if want == gw.AUTO else want
+        order = [gw.NESTED, gw.FLAT] if want == gw.AUTO else [want, gw.FLAT if want == gw.NESTED else gw.NESTED]
+        errors: dict[str, str] = {}
+        for layout in order:
+            try:
+                self._probe(layout)
+            except RemoteError as exc:
+                text = str(exc).removeprefix(f"{self.url}: ")
+                errors[layout] = text if len(text) <= 160 else text[:157] + "..."
+                continue
+            if want in (gw.AUTO, layout):
+                return layout
+            raise RemoteMismatchError(
+                f"{self.url}: layout mismatch: get_action in layout {want!r} failed ({errors[want]}); "
+                f"the server takes layout {layout!r}: set layout={layout} (URL option or mapping "
+                f"field), or layout=auto")
+        raise RemoteMismatchError(
+            f"{self.url}: layout mismatch: no observation layout works ("
+            + "; ".join(f"{k}: {v}" for k, v in errors.items())
+            + "); check the mapping's video / state / language keys")
+
+    def _probe(self, layout: str) -> None:
+        """One get_action in `layout` with blank frames and a zero state; RemoteError if the server
+        refuses it, RemoteMismatchError if it answers actions of the wrong shape."""
+        h, w = self.mapping.probe_image_size
+        blank = {IMAGE: np.zeros((h, w, 3), np.uint8), WRIST_IMAGE: np.zeros((h, w, 3), np.uint8),
+                 STATE: np.zeros(self.mapping.state_dim, np.float32), PROMPT: PROBE_PROMPT}
+        obs = self.mapping.observation(blank, layout=layout)
+        reply = self._call("get_action", self.mapping.request_data(obs, layout), retry_safe=True)
+        try:
+            self.mapping.chunk_from(self._action_of(reply), self.horizon, layout)
+        except ValueError as exc:
+            raise RemoteMismatchError(f"{self.url}: modality mismatch: connect-time get_action in "
+                                      f"layout {layout!r}: {exc}") from None
 
     def _metadata(self) -> PolicyMetadata:
         m = self.mapping
@@ -210,7 +307,8 @@ class GrootPolicy:
         name = self._name or f"groot:{served.get('name', 'gr00t')}"
         return PolicyMetadata(name=name, chunk_length=int(h), action_dim=m.action_dim,
                               needs_images=bool(served.get("needs_images", True)),
-                              extra={"url": self.url, "ulap_server": self._ulap, "codec": self.codec},
+                              extra={"url": self.url, "ulap_server": self._ulap, "codec": self.codec,
+                                     "layout": self.layout},
                               **bounds)
 
     def _call(self, endpoint: str, data, *, retry_safe: bool, seen: set | None = None):
@@ -272,18 +370,27 @@ class GrootServer:
     """Serve one Policy over the GR00T protocol on a background thread (REP socket, one request at a
     time, one policy for all clients, as GR00T's own server); `start()`, `url`, `stop()` or `with`.
 
-    The modality config comes from the mapping and the policy's chunk length. get_action answers
-    [action, {"ulap_infer_ms": ms}]. Errors are answered as {"error": one line}; the server keeps
-    serving. A request must fit in `max_request_bytes` (ZeroMQ drops larger ones)."""
+    The modality config comes from the mapping and the policy's chunk length. `layout` (default:
+    the mapping's, "nested" for auto) is the server kind it stands in for: "nested" (N1.6
+    `PolicyServer`), "flat" (N1.6 with the sim policy wrapper) or "n1.5" (N1.5 inference service:
+    data = the observation, no reset endpoint, prefixed modality keys, the action map alone as
+    reply, unbatched for an unbatched request). get_action answers [action, {"ulap_infer_ms": ms}]
+    otherwise. Errors are answered as {"error": one line}; the server keeps serving. A request must
+    fit in `max_request_bytes` (ZeroMQ drops larger ones)."""
 
     def __init__(self, policy_factory: Callable[[], Policy], host: str = "127.0.0.1", port: int = 0, *,
                  mapping=None, codec: str = gw.NPY, api_token: str | None = None, default_seed: int = 0,
-                 max_request_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+                 max_request_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, layout: str | None = None):
         if codec not in gw.CODECS:
             raise ValueError(f"GrootServer: codec {codec!r}, expected one of {gw.CODECS}")
         self.policy_factory = policy_factory
         self.host, self._requested_port = host, int(port)
         self.mapping = gw.load_mapping(mapping)
+        self.layout = layout or self.mapping.layout
+        if self.layout == gw.AUTO:
+            self.layout = gw.NESTED
+        if self.layout not in gw.LAYOUTS:
+            raise ValueError(f"GrootServer: layout {self.layout!r}, expected one of {gw.LAYOUTS}")
         self.codec, self.api_token, self.default_seed = codec, api_token, int(default_seed)
         self.max_request_bytes = int(max_request_bytes)
         self.port: int | None = None
@@ -374,19 +481,20 @@ class GrootServer:
             data = request.get("data") or {}
             if not isinstance(data, dict):
                 raise ValueError(f"bad request: 'data' must be a map, got {type(data).__name__}")
+            n15 = self.layout == gw.N15
             if endpoint == "ping":
                 result = {"status": "ok", "message": "Server is running",
                           gw.EXTRA_KEY: {"protocol": PROTOCOL_VERSION, "metadata": self.policy.metadata.to_dict(),
-                                         "dims": self.mapping.dims()}}
+                                         "dims": self.mapping.dims(), "layout": self.layout}}
             elif endpoint == "kill":
                 self._stop.set()
                 return _KILLED
             elif endpoint == "get_modality_config":
-                result = self.mapping.modality_config(self.policy.metadata.chunk_length)
-            elif endpoint == "reset":
+                result = self.mapping.modality_config(self.policy.metadata.chunk_length, self.layout)
+            elif endpoint == "reset" and not n15:
                 result = self._reset(data.get("options"))
-            elif endpoint == "get_action":
-                result = self._get_action(data.get("observation"))
+            elif endpoint == "get_action":   # N1.5: data is the observation; N1.6: {"observation", "options"}
+                result = self._get_action(data if n15 else data.get("observation"))
             else:
                 raise ValueError(f"Unknown endpoint: {endpoint}")
             return gw.encode(result, self.codec)
@@ -405,10 +513,17 @@ class GrootServer:
         self.counts["resets"] += 1
         return {}
 
-    def _get_action(self, observation) -> list:
+    def _get_action(self, observation):
         meta = self.policy.metadata
-        images = bool(meta.needs_images) or _has_video(observation, self.mapping)
-        obs = self.mapping.from_observation(observation, images=images)
+        images = bool(meta.needs_images) or _has_video(observation, self.mapping, self.layout)
+        obs = self.mapping.from_observation(observation, images=images, layout=self.layout)
+        episode = (observation.get(gw.EXTRA_KEY) or {}).get("episode") \
+            if isinstance(observation.get(gw.EXTRA_KEY), dict) else None
+        if isinstance(episode, dict) and isinstance(episode.get("task"), str) \
+                and isinstance(episode.get("seed"), int) and not isinstance(episode.get("seed"), bool):
+            self.policy.reset(episode["task"], int(episode["seed"]))   # our client, no reset endpoint
+            self._reset_done = True
+            self.counts["resets"] += 1
         if not self._reset_done:   # never reset with a task: (task or prompt, default seed)
             self.policy.reset(str(obs.get(TASK) or obs.get(PROMPT) or ""), self.default_seed)
             self._reset_done = True
@@ -420,45 +535,76 @@ class GrootServer:
             raise ValueError(f"policy {meta.name}: {chunk.shape[0]} actions, expected "
                              f"chunk_length={meta.chunk_length}")
         self.counts["actions"] += 1
-        return [self.mapping.action_dict(chunk), {"ulap_infer_ms": infer_ms}]
+        action = self.mapping.action_dict(chunk, self.layout, self.mapping.batched(observation, self.layout))
+        if self.layout == gw.N15:   # the N1.5 service answers the action map alone
+            return action
+        return [action, {"ulap_infer_ms": infer_ms}]
 
 
 _KILLED = gw.encode({"status": "ok", "message": "Server is shutting down"})
 
 
-def _has_video(observation, mapping: gw.GrootMapping) -> bool:
+def _has_video(observation, mapping: gw.GrootMapping, layout: str) -> bool:
     if not isinstance(observation, dict):
         return False
-    if mapping.layout == "flat":
+    if layout != gw.NESTED:
         return f"video.{mapping.primary_video}" in observation
     return bool(isinstance(observation.get("video"), dict) and observation["video"])
 
 
 # ---- policy specs ----------------------------------------------------------------------------
-_SERVERS: dict = {}   # served-groot:NAME -> one loopback GrootServer per (name, H) per process
+_SERVERS: dict = {}   # served-groot:NAME -> one loopback GrootServer per (name, H, layout, codec) per process
+SERVED_OPTIONS = ("layout", "codec")   # served-groot options that configure the loopback server
 
 
 def served_groot_url(name: str, chunk_length: int) -> str:
-    """URL of a loopback GrootServer of registered policy NAME (started on first use)."""
-
-    key = (name, int(chunk_length))
+    """URL of a loopback GrootServer of registered policy NAME (started on first use); NAME may end
+    in `?layout=..&codec=..`, the server's layout and codec."""
+    name, _, query = name.partition("?")
+    opts = {}
+    for key, value in _query(f"served-groot:{name}", query):
+        if key not in SERVED_OPTIONS:
+            raise ValueError(f"served-groot:{name}: unknown server option {key!r} ({', '.join(SERVED_OPTIONS)})")
+        opts[key] = value
+    layout, codec = opts.get("layout", gw.NESTED), opts.get("codec", gw.NPY)
+    if layout not in gw.LAYOUTS:
+        raise ValueError(f"served-groot:{name}: layout={layout!r}, expected one of {', '.join(gw.LAYOUTS)}")
+    if codec not in gw.CODECS:
+        raise ValueError(f"served-groot:{name}: codec={codec!r}, expected one of {', '.join(gw.CODECS)}")
+    key = (name, int(chunk_length), layout, codec)
     if key not in _SERVERS:
         make_policy(name, chunk_length=chunk_length)   # unknown name: one-line error before serving
-        _SERVERS[key] = GrootServer(lambda: make_policy(name, chunk_length=chunk_length)).start()
+        _SERVERS[key] = GrootServer(lambda: make_policy(name, chunk_length=chunk_length),
+                                    layout=layout, codec=codec).start()
     return _SERVERS[key].url
 
 
+def _query(spec: str, query: str) -> list[tuple[str, str]]:
+    try:
+        return urllib.parse.parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise ValueError(f"{spec}: options {query!r} are not key=value pairs joined by '&'") from None
+
+
 def parse_groot_spec(spec: str) -> tuple[str, dict]:
-    """`groot:tcp://HOST:PORT[?mapping=..&codec=..&timeout=S]` -> (url, GrootPolicy kwargs)."""
+    """`groot:tcp://HOST:PORT[?mapping=..&codec=..&layout=..&probe=0|1&timeout=S&token=T]` ->
+    (url, GrootPolicy kwargs)."""
     rest = spec.removeprefix("groot:")
     url, _, query = rest.partition("?")
     kwargs: dict = {}
-    for key, values in urllib.parse.parse_qs(query, keep_blank_values=True, strict_parsing=bool(query)).items():
-        value = values[-1]
+    for key, value in dict(_query(spec, query)).items():
         if key == "mapping":
             kwargs["mapping"] = value
         elif key == "codec":
             kwargs["codec"] = value
+        elif key == "layout":
+            if value not in (gw.AUTO,) + gw.LAYOUTS:
+                raise ValueError(f"{spec}: layout={value!r}, expected one of auto, {', '.join(gw.LAYOUTS)}")
+            kwargs["layout"] = value
+        elif key == "probe":
+            if value not in ("0", "1"):
+                raise ValueError(f"{spec}: probe={value!r}, expected 0 or 1")
+            kwargs["probe"] = value == "1"
         elif key == "timeout":
             try:
                 kwargs["call_timeout"] = float(value)
@@ -467,13 +613,20 @@ def parse_groot_spec(spec: str) -> tuple[str, dict]:
         elif key == "token":
             kwargs["api_token"] = value
         else:
-            raise ValueError(f"{spec}: unknown option {key!r} (mapping, codec, timeout, token)")
+            raise ValueError(f"{spec}: unknown option {key!r} (mapping, codec, layout, probe, timeout, "
+                             f"token)")
     return url, kwargs
 
 
 def build_groot_policy(spec: str, chunk_length: int) -> GrootPolicy:
-    """`groot:tcp://...` or `served-groot:NAME` -> a connected GrootPolicy expecting H actions."""
+    """`groot:tcp://...` or `served-groot:NAME[?..]` -> a connected GrootPolicy expecting H actions
+    (for served-groot, `layout` and `codec` configure the server, the client finds them itself)."""
     if spec.startswith("served-groot:"):
-        spec = "groot:" + served_groot_url(spec.removeprefix("served-groot:"), chunk_length)
+        name, _, query = spec.removeprefix("served-groot:").partition("?")
+        pairs = _query(spec, query)
+        server = urllib.parse.urlencode([(k, v) for k, v in pairs if k in SERVED_OPTIONS])
+        client = urllib.parse.urlencode([(k, v) for k, v in pairs if k not in SERVED_OPTIONS])
+        spec = "groot:" + served_groot_url(name + (f"?{server}" if server else ""), chunk_length) \
+            + (f"?{client}" if client else "")
     url, kwargs = parse_groot_spec(spec)
     return GrootPolicy(url, expected_chunk_length=chunk_length, **kwargs)

@@ -15,7 +15,7 @@ import zmq
 
 from ulap.jobs.policies import build_policy
 from ulap.remote import groot_wire as gw
-from ulap.remote.client import InfrastructureError, RemoteError, RemoteMismatchError
+from ulap.remote.client import InfrastructureError, RemoteError, RemoteMismatchError, RemotePolicyError
 from ulap.remote.dummy import DummyPolicy, make_dummy
 from ulap.remote.groot import GrootPolicy, GrootServer, parse_groot_spec
 
@@ -294,13 +294,17 @@ def test_policy_talks_to_minimal_server_with_documented_shapes():
     with MiniGroot(lambda req: [_actions(), {}], reset=False) as srv:
         with GrootPolicy(f"tcp://127.0.0.1:{srv.port}", expected_chunk_length=16) as pol:
             assert not pol.metadata.extra["ulap_server"] and pol.codec == gw.NPY
+            assert pol.layout == "nested"   # found by the connect-time probe
             pol.reset("lift", 0)   # no reset endpoint on this server: skipped from now on
             pol.reset("lift", 1)
             chunk = pol.act(make_obs(0))
             assert chunk.shape == (16, 7) and np.allclose(chunk[0], 0.1 * np.arange(7))
     resets = [r for r in srv.requests if r["endpoint"] == "reset"]
     assert len(resets) == 1
-    obs = [r for r in srv.requests if r["endpoint"] == "get_action"][0]["data"]["observation"]
+    probe, act = [r["data"]["observation"] for r in srv.requests if r["endpoint"] == "get_action"]
+    assert probe["video"]["image"].shape == (1, 1, 256, 256, 3) and not probe["video"]["image"].any()
+    assert probe["language"] == {"annotation.human.action.task_description": [["hold still"]]}
+    obs = act
     assert set(obs) == {"video", "state", "language"}   # a GR00T server gets no ulap extension
     assert obs["video"]["image"].shape == (1, 1, 32, 32, 3) and obs["video"]["image"].dtype == np.uint8
     assert obs["state"]["gripper"].shape == (1, 1, 2) and obs["state"]["x"].dtype == np.float32
@@ -319,7 +323,13 @@ def test_policy_talks_to_minimal_server_with_documented_shapes():
 ])
 def test_wrong_shapes_name_the_field(reply, needle):
     with MiniGroot(reply) as srv:
-        with GrootPolicy(f"tcp://127.0.0.1:{srv.port}", expected_chunk_length=16) as pol:
+        url = f"tcp://127.0.0.1:{srv.port}"
+        if needle is not None:   # the connect-time probe already sees the reply's shapes
+            with pytest.raises(RemoteMismatchError, match="connect-time get_action in layout 'nested'.*"
+                               + needle) as info:
+                GrootPolicy(url, expected_chunk_length=16)
+            one_line(info)
+        with GrootPolicy(url, expected_chunk_length=16, probe=False) as pol:
             if needle is None:
                 assert pol.act(make_obs(0)).shape == (16, 7)
                 return
@@ -336,7 +346,11 @@ def test_wrong_shapes_name_the_field(reply, needle):
 ])
 def test_malformed_reply(reply, cls, needle):
     with MiniGroot(reply) as srv:
-        with GrootPolicy(f"tcp://127.0.0.1:{srv.port}", expected_chunk_length=16) as pol:
+        with pytest.raises(RemotePolicyError, match=needle) as info:   # with the probe, at connect
+            GrootPolicy(f"tcp://127.0.0.1:{srv.port}", expected_chunk_length=16)
+        one_line(info)
+        with GrootPolicy(f"tcp://127.0.0.1:{srv.port}", expected_chunk_length=16, layout="nested",
+                         probe=False) as pol:
             with pytest.raises(cls, match=needle) as info:
                 pol.act(make_obs(0))
             one_line(info)
@@ -381,8 +395,13 @@ def test_specs():
     assert parse_groot_spec("groot:tcp://h:5555") == ("tcp://h:5555", {})
     assert parse_groot_spec("groot:tcp://h:5555?mapping=libero_panda&codec=npy&timeout=2.5") == \
         ("tcp://h:5555", {"mapping": "libero_panda", "codec": "npy", "call_timeout": 2.5})
-    with pytest.raises(ValueError, match="unknown option 'x'"):
-        parse_groot_spec("groot:tcp://h:1?x=1")
+    assert parse_groot_spec("groot:tcp://h:1?layout=n1.5&probe=0") == \
+        ("tcp://h:1", {"layout": "n1.5", "probe": False})
+    for bad, needle in (("?x=1", "unknown option 'x'"), ("?layout=n16", r"layout='n16', expected one of auto, nested"),
+                        ("?probe=yes", "probe='yes', expected 0 or 1"), ("?layout", "not key=value pairs")):
+        with pytest.raises(ValueError, match=needle) as info:
+            parse_groot_spec("groot:tcp://h:1" + bad)
+        one_line(info)
     with pytest.raises(ValueError, match="did you mean 'teacher'"):
         build_policy("served-groot:teachr", 16)
     with GrootServer(lambda: make_dummy(16)) as srv:
