@@ -4,6 +4,8 @@ from __future__ import annotations
 import difflib
 import fnmatch
 import heapq
+import os
+import sys
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -18,7 +20,7 @@ from pipeline.statcache import StatCache
 
 # Bump whenever engine code changes how keys are computed or what an artifact contains
 # (tests/pipeline/test_engine_format.py pins the source that does so).
-ENGINE_FORMAT = 3
+ENGINE_FORMAT = 4
 
 
 def instance_name(stage: str, variant: str = "") -> str:
@@ -48,15 +50,16 @@ class Instance:
 @dataclass
 class App:
     name: str
-    root: Path                              # project root (code, manifests)
+    root: Path                              # code root: the folder holding `packages` (a checkout or site-packages)
     stages: list[Stage]
     schema: type                            # pydantic model of a manifest
     packages: tuple[str, ...]               # top-level project packages followed by the code hash
     versions_of: tuple[str, ...] = ()       # distributions whose versions enter every key (besides the
                                             # ones behind each stage's third-party imports)
-    store_dir: Path | None = None           # default: <root>/artifacts
-    manifests_dir: Path | None = None       # default: <root>/manifests
-    reports_dir: Path | None = None         # default: <root>/reports
+    project: Path | None = None             # project root (the user's manifests, store, reports); default: root
+    store_dir: Path | None = None           # default: <project>/artifacts
+    manifests_dir: Path | None = None       # default: <project>/manifests
+    reports_dir: Path | None = None         # default: <project>/reports
     default_manifest: str = "default"
     tools: dict[str, tuple[str, Callable[[list[str]], int]]] = field(default_factory=dict)
     file_checks: dict[str, Callable[[Path], None]] = field(default_factory=dict)  # suffix -> raises ValueError
@@ -70,9 +73,10 @@ class App:
 
     def __post_init__(self):
         self.root = Path(self.root)
-        self.store_dir = Path(self.store_dir or self.root / "artifacts")
-        self.manifests_dir = Path(self.manifests_dir or self.root / "manifests")
-        self.reports_dir = Path(self.reports_dir or self.root / "reports")
+        self.project = Path(self.project or self.root)
+        self.store_dir = Path(self.store_dir or self.project / "artifacts")
+        self.manifests_dir = Path(self.manifests_dir or self.project / "manifests")
+        self.reports_dir = Path(self.reports_dir or self.project / "reports")
         names = [s.name for s in self.stages]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate stage names in {names}")
@@ -130,6 +134,36 @@ class App:
     def versions(self, stage: str) -> dict[str, str]:
         """{distribution: version} for the stage's third-party imports plus `versions_of`."""
         return self.distributions.for_modules(self.code.third_party(self.stage(stage).module), self.versions_of)
+
+    def data_path(self, raw) -> Path:
+        """A data file named in the parameters: absolute as given; a relative one under the project, or,
+        where the project has no such file, under the code root (the defaults that ship with the code)."""
+        p = Path(os.path.expanduser(str(raw)))
+        if p.is_absolute():
+            return p
+        mine = self.project / p
+        return mine if mine.exists() or not (self.root / p).exists() else self.root / p
+
+    def portable_label(self, path) -> str:
+        """A label that does not depend on where the project, the code or the environment lives, so a
+        source checkout and a wheel installation give one key: a file of the code's own packages relative
+        to the code root; else relative to the deepest import-path entry holding it (other than the project
+        folder: an installed distribution's data); else relative to the project; else the absolute path."""
+        ap = os.path.abspath(path)
+        code, project = os.path.abspath(self.root), os.path.abspath(self.project)
+        if ap.startswith(code + os.sep) and os.path.relpath(ap, code).split(os.sep)[0] in self.packages:
+            return os.path.relpath(ap, code).replace(os.sep, "/")
+        best = ""
+        for entry in sys.path:
+            e = os.path.abspath(entry or ".")
+            if e != project and ap.startswith(e + os.sep) and len(e) > len(best):
+                best = e
+        if best:
+            return "sys.path:" + os.path.relpath(ap, best).replace(os.sep, "/")
+        for home in (project, code):
+            if ap.startswith(home + os.sep):
+                return os.path.relpath(ap, home).replace(os.sep, "/")
+        return ap
 
     # ---- manifests ---------------------------------------------------------------------------
     def is_manifest_name(self, stem: str) -> bool:

@@ -31,6 +31,11 @@ def build_parser(app: App) -> argparse.ArgumentParser:
     r.add_argument("--executor", default="local", help="local | ray")
     r.add_argument("--workers", type=int, default=None, help="worker processes (default: number of cores)")
     r.add_argument("--ray-address", default=None, help="existing Ray cluster (default: start a local one)")
+    r.add_argument("--ray-code", choices=("ship", "installed"), default="ship",
+                   help="on a cluster: send this project's code with the run (default), or use the copy installed "
+                        "on the nodes (checked against this one's either way)")
+    r.add_argument("--ray-retries", type=int, default=None, metavar="N",
+                   help="re-run an item lost with its Ray worker or node up to N times (default: 3)")
     r.add_argument("--lock-wait", type=float, default=None, metavar="SECONDS",
                    help="wait at most this long for a stage another live run is building (default: until it is done)")
     r.add_argument("--no-wait", action="store_true", help="fail at once on a stage another live run is building")
@@ -129,7 +134,10 @@ def _dispatch(app: App, args) -> int:
         print(describe_record(latest.meta))
         return 0
     if args.command == "run":
-        executor = Executor(args.executor, args.workers, args.ray_address)
+        if args.ray_retries is not None and args.ray_retries < 0:
+            raise PipelineError(f"--ray-retries: expected an integer >= 0, got {args.ray_retries}")
+        executor = Executor(args.executor, args.workers, args.ray_address, ray_ship_code=args.ray_code == "ship",
+                            ray_retries=args.ray_retries)
         try:
             wait = args.lock_wait
             if wait is not None and (not math.isfinite(wait) or wait < 0):   # nan or inf: wait forever or never

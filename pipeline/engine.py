@@ -75,6 +75,13 @@ class Engine:
         self.executor = executor or Executor("local", 1)
         if not self.executor.release:
             self.executor.release = app.worker_release
+        if getattr(self.executor, "kind", None) == "ray" and self.executor.deployment is None:
+            from pipeline.ray_cluster import Deployment
+
+            self.executor.deployment = Deployment(
+                code_root=app.root, packages=("pipeline", *app.packages), store_dir=app.store_dir,
+                versions=lambda: {d: v for s in app.stages for d, v in app.versions(s.name).items()},
+                ship_code=self.executor.ray_ship_code)
         self.lock_wait = lock_wait
         self._resolved: dict[str, Resolved] = {}
         self._data_paths: dict[str, dict[str, str]] = {}
@@ -172,23 +179,10 @@ class Engine:
         return out
 
     def _path(self, raw) -> Path:
-        p = Path(os.path.expanduser(str(raw)))
-        return p if p.is_absolute() else self.app.root / p
+        return self.app.data_path(raw)
 
     def _portable(self, path: Path) -> str:
-        """A label that does not depend on where the project or the environment lives."""
-        ap = os.path.abspath(path)
-        root = os.path.abspath(self.app.root)
-        if ap.startswith(root + os.sep):
-            return os.path.relpath(ap, root).replace(os.sep, "/")
-        best = ""
-        for entry in sys.path:
-            e = os.path.abspath(entry or ".")
-            if ap.startswith(e + os.sep) and len(e) > len(best):
-                best = e
-        if best:
-            return "sys.path:" + os.path.relpath(ap, best).replace(os.sep, "/")
-        return ap
+        return self.app.portable_label(path)
 
     def _content_hash(self, path: Path) -> str:
         cache = self.app.cache
@@ -313,7 +307,8 @@ class Engine:
             params = params_view(res.parts["params"], name)
             ctx = Context(stage=name, out=tmp, params=params,
                           manifest=ManifestGuard(self.manifest, name, stage.reads_manifest_name),
-                          inputs=inputs, mapper=self.executor.map, key=res.key, root=self.app.root,
+                          inputs=inputs, mapper=self.executor.map, key=res.key, root=self.app.project,
+                          resolve=self.app.data_path,
                           variant=inst.variant, variant_overrides=res.parts.get("variants", {}),
                           gathered=stage.deps_all_variants, declared=(*stage.outputs, *stage.optional_outputs))
             t0 = time.time()

@@ -2,8 +2,8 @@
 
 `importlib.metadata.packages_distributions()` walks every installed distribution (a few hundred ms
 with a large environment), so its result is cached in the stat cache under a fingerprint of the
-import path: every `sys.path` directory outside the project with its mtime (installing, removing or
-upgrading a distribution adds or removes a `*.dist-info` entry, which changes its directory's mtime).
+import path: every `sys.path` directory with its mtime, but a source checkout's own folder (installing,
+removing or upgrading a distribution adds or removes a `*.dist-info` entry, which changes its directory's mtime).
 """
 from __future__ import annotations
 
@@ -31,14 +31,17 @@ class Distributions:
     def __init__(self, cache: StatCache, project_root: Path):
         self.cache = cache
         self.project_root = os.path.abspath(project_root)
+        # the code root is an installation folder (site-packages) when the project is installed from a wheel:
+        # then its mtime is what changes when a distribution is added or removed
+        self.installed = any(Path(self.project_root).glob("*.dist-info"))
         self._table: dict | None = None
 
     def fingerprint(self) -> str:
         entries = []
         for entry in sys.path:
             p = os.path.abspath(entry or ".")
-            if p == self.project_root or p.startswith(self.project_root + os.sep):
-                continue
+            if p == self.project_root and not self.installed:
+                continue   # a source checkout's own folder: its mtime moves with every edit
             try:
                 entries.append([p, os.stat(p).st_mtime_ns])
             except OSError:

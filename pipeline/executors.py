@@ -11,19 +11,20 @@ calls the application's `release` hook (its caches let go of the previous stage'
 freed memory back to the system and starts a new peak-memory window, so a worker holds one stage's
 resources at a time and reports its peak resident memory per stage (`peaks_mb()`). What a process
 cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope local
-workers resident above `recycle_mb` are replaced by fresh ones.
+workers resident above `recycle_mb` are replaced by fresh ones. Ray (a local one or an existing
+cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
 """
 from __future__ import annotations
 
 import importlib
 import os
-import sys
 
 from pipeline import memory
 from pipeline.errors import PipelineError
 from pipeline.progress import Progress
 
 EXECUTORS = ("local", "ray")
+RAY_RETRIES = 3       # an item lost with its Ray worker or node is re-run this often
 RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
 
 
@@ -88,13 +89,10 @@ class Scoped:
         return out, os.getpid(), round(memory.peak_rss_mb(), 1)
 
 
-def _call(fn, item):   # Ray remote functions must be plain functions
-    return fn(item)
-
-
 class Executor:
     def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None,
-                 release: str = "", recycle_mb: float = RECYCLE_MB):
+                 release: str = "", recycle_mb: float = RECYCLE_MB, ray_ship_code: bool = True,
+                 ray_retries: int | None = None):
         if kind not in EXECUTORS:
             raise PipelineError(f"--executor: unknown executor '{kind}'; expected one of {', '.join(EXECUTORS)}")
         if workers is not None and workers < 1:
@@ -102,7 +100,10 @@ class Executor:
         self.kind = kind
         self.workers = workers or default_workers()
         self.ray_address = ray_address
-        self._ray_started = False
+        self.ray_ship_code = ray_ship_code
+        self.ray_retries = RAY_RETRIES if ray_retries is None else ray_retries
+        self.deployment = None     # pipeline.ray_cluster.Deployment: what cluster nodes must share (the engine sets it)
+        self._ray = None
         self._pool = None
         self.release = release     # the application's "module:function" that drops a scope's resources
         self._scope = None
@@ -149,7 +150,11 @@ class Executor:
             return []
         call = Scoped(fn, self._scope, self.release)
         if self.kind == "ray":
-            return self._map_ray(call, items, progress)
+            if self._ray is None:
+                from pipeline.ray_cluster import RayCluster
+
+                self._ray = RayCluster(self.ray_address, self.workers, self.deployment, self.ray_retries)
+            return self._ray.map(call, items, desc, progress, self._record)
         if self.workers == 1 or len(items) == 1:
             out = []
             for item in items:
@@ -195,37 +200,8 @@ class Executor:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
-    def _map_ray(self, fn, items, progress) -> list:
-        try:
-            import ray
-        except ImportError:
-            raise PipelineError("--executor ray: the 'ray' package is not installed (pip install 'ray[default]')") from None
-        if not ray.is_initialized():
-            if self.ray_address:
-                ray.init(address=self.ray_address, log_to_driver=False)
-            else:
-                # local cluster: workers must import the same project modules as this process
-                path = os.pathsep.join(p for p in sys.path if p)
-                ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
-                         runtime_env={"env_vars": {"PYTHONPATH": path}})
-            self._ray_started = True
-        remote = ray.remote(num_cpus=1)(_call)
-        fn_ref = ray.put(fn)
-        refs = [remote.remote(fn_ref, item) for item in items]
-        index = {ref: i for i, ref in enumerate(refs)}
-        results: list = [None] * len(items)
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                results[index[ref]] = self._record(ray.get(ref))
-                progress.update()
-        return results
-
     def close(self) -> None:
         self._close_pool()
-        if self._ray_started:
-            import ray
-
-            ray.shutdown()
-            self._ray_started = False
+        if self._ray is not None:
+            self._ray.close()
+            self._ray = None

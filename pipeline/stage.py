@@ -206,6 +206,7 @@ class Context:
     mapper: Callable                # (fn, items, desc) -> list
     key: str = ""
     root: Path = Path(".")           # project root: data files named in params are relative to it
+    resolve: Callable | None = None  # App.data_path: a relative data file under the project, else the code's
     counts: dict[str, Any] = field(default_factory=dict)
     checks: list[dict] = field(default_factory=list)
     volatile: set[str] = field(default_factory=set)
@@ -213,6 +214,11 @@ class Context:
     variant_overrides: dict[str, dict] = field(default_factory=dict)  # gathering stages: {variant: {dotted: value}}
     gathered: tuple[str, ...] = ()   # Stage.deps_all_variants
     declared: tuple[str, ...] = ()   # Stage.outputs + optional_outputs (empty: undeclared, anything goes)
+
+    def data_path(self, rel) -> Path:
+        """The file a parameter names: absolute as given, else under the project root, falling back to the
+        copy that ships with the code (e.g. a packaged table left at its default)."""
+        return self.resolve(rel) if self.resolve else self.root / rel
 
     def output(self, rel: str) -> Path:
         """The path to write the declared output `rel` to (its folder created)."""

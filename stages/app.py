@@ -25,7 +25,9 @@ from stages.config import ManifestSchema
 from ulap.control.schedulers import format_fraction, parse_fraction
 from ulap.io.episodes import read_episode
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[1]     # the code: a source checkout, or site-packages after `pip install`
+PROJECT_MARKER = "ulap-project.toml"          # written by `ulap init`; marks a project folder
+PROJECT_ENV = "ULAP_PROJECT"
 # MUJOCO_GL picks the renderer (EGL / OSMesa), and with it the pixels every image-based stage sees.
 ENV_KEYS = ("MUJOCO_GL", "PYOPENGL_PLATFORM")
 FRACTION_KEYS = ("evaluate.fractions", "evaluate.latency.rho", "replay.fractions")
@@ -158,9 +160,35 @@ STAGES = [
 
 
 
-def build_app() -> App:
-    return App(name="ulap", root=ROOT, stages=STAGES, schema=ManifestSchema, packages=("stages", "ulap"),
+def packaged_manifests() -> Path:
+    """The experiment manifests that ship with the code: a wheel's copy (stages/manifests, see pyproject.toml)
+    or a source checkout's manifests/."""
+    inside = Path(__file__).resolve().parent / "manifests"
+    return inside if inside.is_dir() else ROOT / "manifests"
+
+
+def is_project(d: Path) -> bool:
+    """A folder `ulap init` made, or a source checkout of this repository."""
+    return (d / PROJECT_MARKER).is_file() or ((d / "manifests").is_dir() and (d / "stages" / "app.py").is_file())
+
+
+def project_root(explicit: str | os.PathLike | None = None) -> Path:
+    """Where manifests, the artifact store and reports live, never the installed package's folder:
+    `--project DIR`, else $ULAP_PROJECT, else the nearest folder at or above the working directory that
+    is a project (is_project), else the working directory itself."""
+    chosen = explicit or os.environ.get(PROJECT_ENV)
+    if chosen:
+        return Path(chosen).expanduser().resolve()
+    here = Path.cwd().resolve()
+    return next((d for d in (here, *here.parents) if is_project(d)), here)
+
+
+def build_app(project: str | os.PathLike | None = None) -> App:
+    proj = project_root(project)
+    own = proj / "manifests"
+    return App(name="ulap", root=ROOT, project=proj, stages=STAGES, schema=ManifestSchema, packages=("stages", "ulap"),
                env_keys=ENV_KEYS, canonicalize=canonicalize, instance_groups=("benchmarks", "variants"),
+               manifests_dir=own if own.is_dir() else packaged_manifests(),
                store_dir=os.environ.get("ULAP_ARTIFACTS") or None,    # tests point these at temp dirs
                reports_dir=os.environ.get("ULAP_REPORTS") or None,
                file_checks={".mcap": _mcap_readable}, worker_release="ulap.jobs.cache:release")

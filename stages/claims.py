@@ -9,7 +9,7 @@ from ulap.report.claims import audit, load_ledger, summary, write_markdown
 
 def run(ctx):
     rel = ctx.params["claims"]["ledger"]
-    results = audit(load_ledger(ctx.root / rel), rel)
+    results = audit(load_ledger(ctx.data_path(rel)), rel)
     write_markdown(results, ctx.output("claims.md"))
     with open(ctx.output("claims.csv"), "w", newline="") as f:
         w = csv.writer(f)

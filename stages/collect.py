@@ -74,8 +74,7 @@ def check_interleaving(ctx) -> None:
 def run_import(ctx):
     """The successful episodes of a LeRobot v3.0 dataset, written as the rollouts would be."""
     bench, col = ctx.params["benchmark"], ctx.params["collect"]
-    root = Path(os.path.expanduser(col["lerobot"]["path"]))
-    results, summary = import_dataset(root if root.is_absolute() else ctx.root / root, col["lerobot"], bench,
+    results, summary = import_dataset(ctx.data_path(col["lerobot"]["path"]), col["lerobot"], bench,
                                       col["image_format"])
     rows, records = [], []
     for res in results:

@@ -28,7 +28,7 @@ from stages.inputs import base_policy
 
 def run(ctx):
     p = ctx.params["costs"]
-    _, profiles = load_cost_table(ctx.root / p["table"])
+    _, profiles = load_cost_table(ctx.data_path(p["table"]))
     all_rows = EPISODES.read(ctx.input("evaluate").file("episodes.csv"))
     rows = [r for r in all_rows if r["family"] not in OWN_LOCAL_PATH]  # their local path is not ULAP
     info = TrainInfo.read(ctx.input("train").path)

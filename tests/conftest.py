@@ -120,3 +120,82 @@ def no_process_left_behind():
         time.sleep(0.5)
         left = _descendants(os.getpid())
     assert not left, f"processes left running by the test suite: {left}"
+
+
+class RayTestCluster:
+    """A real two-node Ray cluster on this machine, started with the `ray` CLI as a user would: a head
+    node (1 CPU) and a second node (1 CPU, resource `second`) whose workers import a *modified* copy of the
+    `pipeline` package first (PYTHONPATH), so code shipping and the version check can be seen. The
+    pipeline connects to it as a client through `address`."""
+
+    def __init__(self):
+        import socket
+        import tempfile
+
+        self.ray = str(Path(sys.executable).parent / "ray")
+        self.base = Path(tempfile.mkdtemp(prefix="rayt", dir="/tmp"))   # short: Ray's socket paths are limited
+        other = self.base / "other"
+        shutil.copytree(REPO / "pipeline", other / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
+        with open(other / "pipeline" / "memory.py", "a") as fh:
+            fh.write("\nOTHER_VERSION = True\n")
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.address = f"127.0.0.1:{self.port}"
+        env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+        self._cli("start", "--head", "--port", str(self.port), "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
+                  "--include-dashboard", "false", "--temp-dir", str(self.base / "t"), env=env)
+        self.env, self.other = env, other
+        self.ensure_second()
+
+    def ensure_second(self) -> None:
+        """Start the second node unless it is running."""
+        if self.second_raylet() is None:
+            self._cli("start", "--address", self.address, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
+                      "--resources", '{"second": 1}', env=dict(self.env, PYTHONPATH=str(self.other)))
+
+    def _cli(self, *args, env=None):
+        proc = subprocess.run([self.ray, *args], env=env or os.environ, capture_output=True, text=True, timeout=240)
+        if proc.returncode != 0:
+            raise AssertionError(f"ray {' '.join(args[:2])} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+
+    def second_raylet(self) -> int | None:
+        """The pid of the second node's raylet (the one whose resources name `second`)."""
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
+                except OSError:
+                    continue
+                if b"/raylet " in cmd and b"second" in cmd and str(self.base).encode() in cmd:
+                    return int(d.name)
+        return None
+
+    def kill_second_node(self) -> bool:
+        """SIGKILL the second node's raylet and every process under it (its workers)."""
+        import signal
+
+        raylet = self.second_raylet()
+        if raylet is None:
+            return False
+        children = subprocess.run(["pgrep", "-P", str(raylet)], capture_output=True, text=True).stdout.split()
+        for pid in [raylet, *map(int, children)]:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        return True
+
+    def stop(self):
+        subprocess.run([self.ray, "stop", "--force"], capture_output=True, timeout=120)
+        shutil.rmtree(self.base, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    pytest.importorskip("ray")
+    cluster = RayTestCluster()
+    try:
+        yield cluster
+    finally:
+        cluster.stop()

@@ -15,8 +15,8 @@ from pipeline.hashing import sha256_text
 PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
-           "manifest.py", "params.py", "stage.py", "statcache.py", "store.py")
-PINNED = (3, "060fc7374ba54607c0fc6dc2271d437343c25074a54e1d9e07828d69312c3899")
+           "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
+PINNED = (4, "2e05ee787c797e554e466463d3185af0e051040c81b45689579ad5f65aeffeb6")
 
 
 def shaping_hash() -> str:

@@ -55,17 +55,39 @@ def test_smoke_with_one_and_two_workers_gives_identical_keys_and_bytes(tmp_path)
 
 
 @pytest.mark.slow
-def test_smoke_chain_on_ray_gives_identical_keys_and_bytes(tmp_path):
-    """The base chain up to `evaluate` (collect, audit, encode, train, act, evaluate) on Ray's local cluster
-    reproduces the keys and non-volatile bytes of the local-worker store."""
+def test_smoke_chain_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluster, tmp_path):
+    """The base chain up to `evaluate` (collect, audit, encode, train, act, evaluate) on a real two-node Ray
+    cluster with the pipeline as its client (its code shipped, checked on both nodes), the second node
+    killed mid-evaluate: the run finishes, its lost episodes re-run on the head, or, should their retries
+    run out, it fails in one line, publishes nothing, and a rerun finishes. Keys and non-volatile bytes
+    equal the local-worker store's."""
     reference = os.environ.get("ULAP_SMOKE_REFERENCE")
     if reference and Path(reference).is_dir():
         ref_store = Path(reference)
     else:
         ref_store = tmp_path / "local" / "artifacts"
         build(ref_store, tmp_path / "local" / "reports", "evaluate", "--workers", "2")
-    build(tmp_path / "ray" / "artifacts", tmp_path / "ray" / "reports", "evaluate", "--executor", "ray", "--workers", "2")
-    ref, ray = artifacts(ref_store), artifacts(tmp_path / "ray" / "artifacts")
+    ray_cluster.ensure_second()
+    store, reports = tmp_path / "ray" / "artifacts", tmp_path / "ray" / "reports"
+    env = dict(os.environ, ULAP_ARTIFACTS=str(store), ULAP_REPORTS=str(reports), MUJOCO_GL="egl")
+    args = [sys.executable, "-m", "stages.cli", "run", "evaluate", "--manifest", "smoke", "--executor", "ray",
+            "--ray-address", ray_cluster.address]
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    lines, killed = [], False
+    for line in proc.stderr:
+        lines.append(line)
+        if not killed and line.startswith("[evaluate: episodes]"):
+            killed = ray_cluster.kill_second_node()
+    rc = proc.wait(timeout=2400)
+    err = "".join(lines)
+    assert killed, err[-3000:]
+    assert "ray: 2 node(s), 2 CPU(s), same code (shipped from this driver" in err
+    if rc != 0:
+        last = [l for l in lines if l.strip()][-1]
+        assert last.startswith("ulap: error: ray: evaluate") and "was lost" in last, err[-3000:]
+        assert not list(store.glob("evaluate/latest-smoke*.json"))
+        build(store, reports, "evaluate", "--executor", "ray", "--ray-address", ray_cluster.address)
+    ref, ray = artifacts(ref_store), artifacts(store)
     assert {"collect", "encode", "train", "evaluate"} <= set(ray)
     for stage in ray:
         assert ray[stage]["key"] == ref[stage]["key"], f"{stage}: keys differ on Ray"

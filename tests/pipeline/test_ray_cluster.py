@@ -1,0 +1,158 @@
+"""Ray: a local Ray started by the pipeline, and an existing multi-node cluster with the pipeline as its
+client (pipeline/ray_cluster.py): code shipped and checked, the store checked, items lost with a node
+retried and their results unchanged."""
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.errors import PipelineError
+from pipeline.executors import Executor
+from pipeline.ray_cluster import Deployment, code_fingerprint, verdict
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_verdict_names_the_node_and_what_differs():
+    ok = {"token": "t", "code": "c" * 64, "versions": {"torch": "2.13.0"}}
+    store = Path("/shared/artifacts")
+    assert verdict("n1", ok, "c" * 64, {"torch": "2.13.0"}, "t", store) is None
+    why = verdict("n1", dict(ok, token="unreadable: No such file or directory"), "c" * 64, {"torch": "2.13.0"}, "t", store)
+    assert why.startswith("ray: node n1 does not see the artifact store at /shared/artifacts") and "\n" not in why
+    why = verdict("n1", dict(ok, versions={"torch": "2.12.0"}), "c" * 64, {"torch": "2.13.0"}, "t", store)
+    assert "n1 has torch 2.12.0, this driver 2.13.0" in why
+    why = verdict("n1", dict(ok, versions={}), "c" * 64, {"torch": "2.13.0"}, "t", store)
+    assert "torch not installed" in why
+    why = verdict("n1", dict(ok, code="d" * 64), "c" * 64, {"torch": "2.13.0"}, "t", store)
+    assert "runs other code than this driver (fingerprint dddddddddddd vs cccccccccccc)" in why
+
+
+def test_code_fingerprint_follows_every_module_byte(tmp_path, monkeypatch):
+    pkg = tmp_path / "fpkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "m.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    a = code_fingerprint(["fpkg"])
+    assert a == code_fingerprint(["fpkg"])
+    (pkg / "sub" / "m.py").write_text("X = 1  # a comment is a byte too\n")
+    assert code_fingerprint(["fpkg"]) != a
+    assert code_fingerprint(["no_such_package_here"]) != code_fingerprint(["fpkg"])
+
+
+def square_slowly(item):
+    """x squared after a nap; with `marks`, first leaves `<marks>/<x>.<node id>` to say where it runs."""
+    if item.get("marks"):
+        import ray
+
+        Path(item["marks"], f"{item['x']}.{ray.get_runtime_context().get_node_id()}").touch()
+    time.sleep(item["sleep"])
+    return item["x"] ** 2
+
+
+def kill_when_busy(cluster, marks: Path, done: list) -> threading.Thread:
+    """Kill the second node once an item has started there (its mark is written)."""
+    import ray
+
+    def watch():
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if ray.is_initialized():
+                second = [n["NodeID"] for n in ray.nodes() if n.get("Alive") and "second" in n.get("Resources", {})]
+                if second and any(p.suffix == "." + second[0] for p in marks.glob("*.*")):
+                    done.append(cluster.kill_second_node())
+                    return
+            time.sleep(0.2)
+        done.append(False)
+
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    return t
+
+
+@pytest.fixture
+def by_value():
+    """Functions of this test module travel to Ray workers by value (the workers cannot import tests/)."""
+    ray = pytest.importorskip("ray")
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    yield
+    ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+
+
+def deployment(store: Path, ship: bool) -> Deployment:
+    return Deployment(code_root=ROOT, packages=("pipeline",), store_dir=store, ship_code=ship,
+                      versions=lambda: {"numpy": __import__("numpy").__version__})
+
+
+@pytest.mark.slow
+def test_a_local_ray_started_by_the_pipeline_maps_in_item_order(by_value):
+    ex = Executor("ray", workers=2)
+    try:
+        assert ex.map(square_slowly, [{"x": x, "sleep": 0.0} for x in range(7)]) == [x * x for x in range(7)]
+    finally:
+        ex.close()
+
+
+@pytest.mark.slow
+def test_a_cluster_node_with_other_code_is_refused_unless_the_code_is_shipped(ray_cluster, by_value, tmp_path, capsys):
+    ray_cluster.ensure_second()
+    items = [{"x": x, "sleep": 0.0} for x in range(4)]
+    ex = Executor("ray", ray_address=ray_cluster.address)
+    ex.deployment = deployment(tmp_path / "store", ship=False)   # the second node imports a modified pipeline
+    try:
+        with pytest.raises(PipelineError, match=r"^ray: node 127\.0\.0\.1 \([0-9a-f]{8}\) runs other code than this "
+                                                r"driver .*ship its code"):
+            ex.map(square_slowly, items)
+    finally:
+        ex.close()
+    ex = Executor("ray", ray_address=ray_cluster.address)
+    ex.deployment = deployment(tmp_path / "store", ship=True)
+    try:
+        assert ex.map(square_slowly, items) == [0, 1, 4, 9]
+    finally:
+        ex.close()
+    err = capsys.readouterr().err
+    assert "ray: 2 node(s), 2 CPU(s), same code (shipped from this driver" in err
+    assert f"all see the artifact store at {tmp_path / 'store'}" in err
+    assert not list((tmp_path / "store").glob(".ray-probe-*"))   # the probe's token file is gone
+
+
+@pytest.mark.slow
+def test_items_lost_with_a_killed_node_are_retried_and_results_unchanged(ray_cluster, by_value, tmp_path):
+    ray_cluster.ensure_second()
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    items = [{"x": x, "sleep": 2.0, "marks": str(marks)} for x in range(6)]
+    ex = Executor("ray", ray_address=ray_cluster.address)
+    ex.deployment = deployment(tmp_path / "store", ship=True)
+    killed: list = []
+    kill_when_busy(ray_cluster, marks, killed)
+    try:
+        assert ex.map(square_slowly, items) == [x * x for x in range(6)]
+    finally:
+        ex.close()
+    assert killed == [True] and ray_cluster.second_raylet() is None
+
+
+@pytest.mark.slow
+def test_retries_spent_fail_in_one_line(ray_cluster, by_value, tmp_path):
+    ray_cluster.ensure_second()
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    ex = Executor("ray", ray_address=ray_cluster.address, ray_retries=0)
+    ex.deployment = deployment(tmp_path / "store", ship=True)
+    items = [{"x": x, "sleep": 8.0, "marks": str(marks)} for x in range(2)]   # one on each node
+    killed: list = []
+    kill_when_busy(ray_cluster, marks, killed)
+    try:
+        with pytest.raises(PipelineError, match=r"^ray: items item \d was lost 1 times \(\w+: .*nothing was published"):
+            ex.map(square_slowly, items)
+    finally:
+        ex.close()
+    assert killed == [True]
