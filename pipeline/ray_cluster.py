@@ -1,8 +1,8 @@
 """The Ray side of the executor: a local Ray started here, or an existing cluster (`--ray-address`).
 
 On an existing cluster, before the first item:
-* the code: the project's packages travel to the workers in a Ray runtime environment (`py_modules`,
-  uploaded once per run), or, with `ship_code=False`, the cluster's installed copy is used. Either way
+* the code: the project's packages travel to the workers in a Ray runtime environment (as the job's
+  working directory, uploaded once per run), or, with `ship_code=False`, the cluster's installed copy is used. Either way
   one probe task per node compares that node's code fingerprint (every module's bytes) and the versions
   of the distributions that enter keys with this driver's, and a node that differs is refused in one
   line: its results would carry keys they were not computed under.
@@ -19,8 +19,10 @@ import importlib.metadata
 import importlib.util
 import os
 import secrets
+import shutil
 import socket
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -110,15 +112,28 @@ class RayCluster:
         dep = self.deployment
         env_vars = {k: v for k, v in os.environ.items() if k.startswith(ENV_PREFIXES)}
         if self.address:
+            if dep is not None and not Path(dep.store_dir).is_absolute():
+                raise PipelineError(f"ray: the artifact store path {dep.store_dir} is relative; the cluster's workers "
+                                    f"run elsewhere: give it as an absolute path")
             runtime_env = {"env_vars": env_vars}
+            staged = None
             if dep is not None and dep.ship_code:
-                runtime_env["py_modules"] = [str(Path(dep.code_root) / p) for p in dep.packages]
-                runtime_env["excludes"] = ["__pycache__", "*.pyc"]
+                # the packages alone, as the job's working directory: Ray uploads it once and puts it first
+                # on the workers' import path (with no working_dir it would put this driver's current
+                # folder there instead, and a node holding another copy at that path would import that)
+                staged = Path(tempfile.mkdtemp(prefix="ulap-ray-code-"))
+                for pkg in dep.packages:
+                    shutil.copytree(Path(dep.code_root) / pkg, staged / pkg,
+                                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+                runtime_env["working_dir"] = str(staged)
             try:
                 ray.init(address=self.address, runtime_env=runtime_env, log_to_driver=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise PipelineError(f"--ray-address {self.address}: cannot connect: {str(exc).splitlines()[0]}") \
                     from None
+            finally:
+                if staged is not None:
+                    shutil.rmtree(staged, ignore_errors=True)
             self.started = True
             if dep is not None:
                 self._check(dep)

@@ -124,9 +124,9 @@ def no_process_left_behind():
 
 class RayTestCluster:
     """A real two-node Ray cluster on this machine, started with the `ray` CLI as a user would: a head
-    node (1 CPU) and a second node (1 CPU, resource `second`) whose workers import a *modified* copy of the
-    `pipeline` package first (PYTHONPATH), so code shipping and the version check can be seen. The
-    pipeline connects to it as a client through `address`."""
+    node (1 CPU) and a second node (1 CPU, resource `second`); the pipeline connects to it as a client
+    through `address`. `other` holds a modified copy of the `pipeline` package, to ship as code that
+    differs from the driver's."""
 
     def __init__(self):
         import socket
@@ -152,7 +152,7 @@ class RayTestCluster:
         """Start the second node unless it is running."""
         if self.second_raylet() is None:
             self._cli("start", "--address", self.address, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
-                      "--resources", '{"second": 1}', env=dict(self.env, PYTHONPATH=str(self.other)))
+                      "--resources", '{"second": 1}', env=self.env)
 
     def _cli(self, *args, env=None):
         proc = subprocess.run([self.ray, *args], env=env or os.environ, capture_output=True, text=True, timeout=240)

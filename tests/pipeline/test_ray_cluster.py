@@ -85,8 +85,8 @@ def by_value():
     ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
 
 
-def deployment(store: Path, ship: bool) -> Deployment:
-    return Deployment(code_root=ROOT, packages=("pipeline",), store_dir=store, ship_code=ship,
+def deployment(store: Path, ship: bool, code_root: Path = ROOT) -> Deployment:
+    return Deployment(code_root=code_root, packages=("pipeline",), store_dir=store, ship_code=ship,
                       versions=lambda: {"numpy": __import__("numpy").__version__})
 
 
@@ -100,25 +100,30 @@ def test_a_local_ray_started_by_the_pipeline_maps_in_item_order(by_value):
 
 
 @pytest.mark.slow
-def test_a_cluster_node_with_other_code_is_refused_unless_the_code_is_shipped(ray_cluster, by_value, tmp_path, capsys):
+def test_workers_with_other_code_are_refused_and_shipped_code_is_checked(ray_cluster, by_value, tmp_path, capsys):
+    """Shipping a modified copy of the package makes the workers' code differ from this driver's: refused
+    in one line before any item; the driver's own copy ships and passes, and so does the copy the nodes
+    import themselves (`--ray-code installed`: here the checkout, as the nodes run from this machine)."""
     ray_cluster.ensure_second()
     items = [{"x": x, "sleep": 0.0} for x in range(4)]
     ex = Executor("ray", ray_address=ray_cluster.address)
-    ex.deployment = deployment(tmp_path / "store", ship=False)   # the second node imports a modified pipeline
+    ex.deployment = deployment(tmp_path / "store", ship=True, code_root=ray_cluster.other)
     try:
-        with pytest.raises(PipelineError, match=r"^ray: node 127\.0\.0\.1 \([0-9a-f]{8}\) runs other code than this "
+        with pytest.raises(PipelineError, match=r"^ray: node [0-9.]+ \([0-9a-f]{8}\) runs other code than this "
                                                 r"driver .*ship its code"):
             ex.map(square_slowly, items)
     finally:
         ex.close()
-    ex = Executor("ray", ray_address=ray_cluster.address)
-    ex.deployment = deployment(tmp_path / "store", ship=True)
-    try:
-        assert ex.map(square_slowly, items) == [0, 1, 4, 9]
-    finally:
-        ex.close()
+    for ship in (True, False):
+        ex = Executor("ray", ray_address=ray_cluster.address)
+        ex.deployment = deployment(tmp_path / "store", ship=ship)
+        try:
+            assert ex.map(square_slowly, items) == [0, 1, 4, 9]
+        finally:
+            ex.close()
     err = capsys.readouterr().err
     assert "ray: 2 node(s), 2 CPU(s), same code (shipped from this driver" in err
+    assert "ray: 2 node(s), 2 CPU(s), same code (installed on the cluster" in err
     assert f"all see the artifact store at {tmp_path / 'store'}" in err
     assert not list((tmp_path / "store").glob(".ray-probe-*"))   # the probe's token file is gone
 

@@ -55,8 +55,8 @@ def test_smoke_with_one_and_two_workers_gives_identical_keys_and_bytes(tmp_path)
 
 
 @pytest.mark.slow
-def test_smoke_chain_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluster, tmp_path):
-    """The base chain up to `evaluate` (collect, audit, encode, train, act, evaluate) on a real two-node Ray
+def test_smoke_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluster, tmp_path):
+    """The whole smoke DAG on a real two-node Ray
     cluster with the pipeline as its client (its code shipped, checked on both nodes), the second node
     killed mid-evaluate: the run finishes, its lost episodes re-run on the head, or, should their retries
     run out, it fails in one line, publishes nothing, and a rerun finishes. Keys and non-volatile bytes
@@ -66,11 +66,11 @@ def test_smoke_chain_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluste
         ref_store = Path(reference)
     else:
         ref_store = tmp_path / "local" / "artifacts"
-        build(ref_store, tmp_path / "local" / "reports", "evaluate", "--workers", "2")
+        build(ref_store, tmp_path / "local" / "reports", "--workers", "2")
     ray_cluster.ensure_second()
     store, reports = tmp_path / "ray" / "artifacts", tmp_path / "ray" / "reports"
     env = dict(os.environ, ULAP_ARTIFACTS=str(store), ULAP_REPORTS=str(reports), MUJOCO_GL="egl")
-    args = [sys.executable, "-m", "stages.cli", "run", "evaluate", "--manifest", "smoke", "--executor", "ray",
+    args = [sys.executable, "-m", "stages.cli", "run", "--manifest", "smoke", "--executor", "ray",
             "--ray-address", ray_cluster.address]
     proc = subprocess.Popen(args, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     lines, killed = [], False
@@ -86,9 +86,9 @@ def test_smoke_chain_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluste
         last = [l for l in lines if l.strip()][-1]
         assert last.startswith("ulap: error: ray: evaluate") and "was lost" in last, err[-3000:]
         assert not list(store.glob("evaluate/latest-smoke*.json"))
-        build(store, reports, "evaluate", "--executor", "ray", "--ray-address", ray_cluster.address)
+        build(store, reports, "--executor", "ray", "--ray-address", ray_cluster.address)
     ref, ray = artifacts(ref_store), artifacts(store)
-    assert {"collect", "encode", "train", "evaluate"} <= set(ray)
+    assert sorted(ray) == sorted(ref) and {"collect", "evaluate", "report"} <= set(ray)
     for stage in ray:
         assert ray[stage]["key"] == ref[stage]["key"], f"{stage}: keys differ on Ray"
         assert ray[stage]["files"] == ref[stage]["files"], f"{stage}: non-volatile files differ on Ray"
