@@ -61,12 +61,17 @@ def code_fingerprint(packages) -> str:
 
 def probe(packages, distributions, token_path: str) -> dict:
     """Run on each node: what it imports and whether it sees the store."""
+    from pipeline.environment import ABSENT, _unpackaged_or_absent
+
     versions = {}
-    for d in distributions:
+    for d in distributions:   # as pipeline.environment names them: a distribution, or "module:NAME"
+        if d.startswith("module:"):
+            versions[d] = _unpackaged_or_absent(d.removeprefix("module:"))
+            continue
         try:
             versions[d] = importlib.metadata.version(d)
         except importlib.metadata.PackageNotFoundError:
-            versions[d] = None
+            versions[d] = ABSENT
     try:
         token = Path(token_path).read_text()
     except OSError as exc:
@@ -83,7 +88,7 @@ def verdict(node: str, seen: dict, code: str, versions: dict[str, str], token: s
     bad = sorted(d for d, v in versions.items() if seen["versions"].get(d) != v)
     if bad:
         d = bad[0]
-        return (f"ray: node {node} has {d} {seen['versions'].get(d) or 'not installed'}, this driver {versions[d]} "
+        return (f"ray: node {node} has {d} {seen['versions'].get(d) or 'absent'}, this driver {versions[d]} "
                 f"({len(bad)} distribution(s) differ): install requirements.txt on every node")
     if seen["code"] != code:
         return (f"ray: node {node} runs other code than this driver (fingerprint {seen['code'][:12]} vs "
@@ -160,11 +165,18 @@ class RayCluster:
             task = ray.remote(num_cpus=0, max_retries=1)(probe)
             refs = {n["NodeID"]: task.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
                     .remote(dep.packages, sorted(versions), str(token_path)) for n in nodes}
-            cpus = 0
+            # a node that died since the cluster last noticed is listed alive for a while: its probe cannot
+            # be placed, and it runs no items either
+            gone_errors = tuple(getattr(ray.exceptions, e) for e in ("TaskUnschedulableError", "NodeDiedError")
+                                if hasattr(ray.exceptions, e))
+            cpus, checked, gone = 0, 0, 0
             for n in nodes:
                 name = f"{n.get('NodeManagerAddress', '?')} ({n['NodeID'][:8]})"
                 try:
                     seen = ray.get(refs[n["NodeID"]], timeout=300)
+                except gone_errors:
+                    gone += 1
+                    continue
                 except Exception as exc:   # noqa: BLE001 - any failure to run the probe is the node's
                     raise PipelineError(f"ray: node {name} could not run the pipeline's probe "
                                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
@@ -172,10 +184,14 @@ class RayCluster:
                 if why:
                     raise PipelineError(why)
                 cpus += int(n.get("Resources", {}).get("CPU", 0))
+                checked += 1
         finally:
             token_path.unlink(missing_ok=True)
+        if not checked:
+            raise PipelineError(f"--ray-address {self.address}: no live node could run the pipeline's probe")
         how = "shipped from this driver" if dep.ship_code else "installed on the cluster"
-        print(f"ray: {len(nodes)} node(s), {cpus} CPU(s), same code ({how}, {code[:12]}) and {len(versions)} "
+        left = f" ({gone} listed node(s) gone)" if gone else ""
+        print(f"ray: {checked} node(s){left}, {cpus} CPU(s), same code ({how}, {code[:12]}) and {len(versions)} "
               f"distribution versions; all see the artifact store at {dep.store_dir} (shared filesystem)",
               file=sys.stderr)
 

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "2e05ee787c797e554e466463d3185af0e051040c81b45689579ad5f65aeffeb6")
+PINNED = (4, "414b61da83bbfb61470a2b1024bbf075463d46d9ee7383f9de978f9b6ba02655")
 
 
 def shaping_hash() -> str:

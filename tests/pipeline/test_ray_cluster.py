@@ -4,6 +4,7 @@ retried and their results unchanged."""
 from __future__ import annotations
 
 import os
+import re
 import sys
 import threading
 import time
@@ -16,6 +17,8 @@ from pipeline.executors import Executor
 from pipeline.ray_cluster import Deployment, code_fingerprint, verdict
 
 ROOT = Path(__file__).resolve().parents[2]
+# the probe's line (a node killed by an earlier test may still be listed for a while: "gone")
+CHECKED = r"ray: 2 node\(s\)( \(\d+ listed node\(s\) gone\))?, 2 CPU\(s\), same code \({how}"
 
 
 def test_verdict_names_the_node_and_what_differs():
@@ -27,7 +30,7 @@ def test_verdict_names_the_node_and_what_differs():
     why = verdict("n1", dict(ok, versions={"torch": "2.12.0"}), "c" * 64, {"torch": "2.13.0"}, "t", store)
     assert "n1 has torch 2.12.0, this driver 2.13.0" in why
     why = verdict("n1", dict(ok, versions={}), "c" * 64, {"torch": "2.13.0"}, "t", store)
-    assert "torch not installed" in why
+    assert "torch absent, this driver 2.13.0" in why
     why = verdict("n1", dict(ok, code="d" * 64), "c" * 64, {"torch": "2.13.0"}, "t", store)
     assert "runs other code than this driver (fingerprint dddddddddddd vs cccccccccccc)" in why
 
@@ -122,8 +125,8 @@ def test_workers_with_other_code_are_refused_and_shipped_code_is_checked(ray_clu
         finally:
             ex.close()
     err = capsys.readouterr().err
-    assert "ray: 2 node(s), 2 CPU(s), same code (shipped from this driver" in err
-    assert "ray: 2 node(s), 2 CPU(s), same code (installed on the cluster" in err
+    assert re.search(CHECKED.format(how="shipped from this driver"), err), err[-3000:]
+    assert re.search(CHECKED.format(how="installed on the cluster"), err), err[-3000:]
     assert f"all see the artifact store at {tmp_path / 'store'}" in err
     assert not list((tmp_path / "store").glob(".ray-probe-*"))   # the probe's token file is gone
 

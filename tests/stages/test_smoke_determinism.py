@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
+# the probe's line (a node killed by an earlier test may still be listed for a while: "gone")
+CHECKED = r"ray: 2 node\(s\)( \(\d+ listed node\(s\) gone\))?, 2 CPU\(s\), same code \({how}"
 
 
 def build(store: Path, reports: Path, *args: str) -> None:
@@ -81,7 +84,7 @@ def test_smoke_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluster, tmp
     rc = proc.wait(timeout=2400)
     err = "".join(lines)
     assert killed, err[-3000:]
-    assert "ray: 2 node(s), 2 CPU(s), same code (shipped from this driver" in err
+    assert re.search(CHECKED.format(how="shipped from this driver"), err), err[-3000:]
     if rc != 0:
         last = [l for l in lines if l.strip()][-1]
         assert last.startswith("ulap: error: ray: evaluate") and "was lost" in last, err[-3000:]

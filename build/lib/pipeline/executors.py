@@ -1,0 +1,207 @@
+"""One map API for fan-out work: in-process, local worker processes, or a Ray cluster.
+
+Results come back in item order and must depend only on the item (seeds derive from item
+identity), so the executor and worker count never change an artifact.
+
+Local worker processes are started on the first map call and kept until `close()`, so the
+per-process resources a worker builds (simulators, ONNX graphs, loaded predictors) serve every
+later map call of the same stage instead of being rebuilt per call. Each map runs in a *scope*
+(`begin(scope)`, the engine's stage instance and key): the first item of a new scope in a process
+calls the application's `release` hook (its caches let go of the previous stage's resources), hands
+freed memory back to the system and starts a new peak-memory window, so a worker holds one stage's
+resources at a time and reports its peak resident memory per stage (`peaks_mb()`). What a process
+cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope local
+workers resident above `recycle_mb` are replaced by fresh ones. Ray (a local one or an existing
+cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+
+from pipeline import memory
+from pipeline.errors import PipelineError
+from pipeline.progress import Progress
+
+EXECUTORS = ("local", "ray")
+RAY_RETRIES = 3       # an item lost with its Ray worker or node is re-run this often
+RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def die_with_parent(parent: int) -> None:
+    """Worker initializer: the worker is killed when the process that started it dies, however it dies
+    (SIGKILL, OOM, a closed terminal), so no warm worker outlives its run holding its memory. Linux:
+    prctl(PR_SET_PDEATHSIG, SIGKILL); elsewhere, and for a parent already gone, a watchdog thread
+    polls the parent's pid."""
+    import signal
+    import threading
+    import time
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
+_SCOPE: list = [None]   # the scope this process last ran an item in
+
+
+def enter_scope(scope, release: str) -> None:
+    """In the process about to run an item of `scope`: on a change of scope, release the previous one's
+    resources (`release`: "module:function", imported only then), give the memory back and start a new
+    peak window."""
+    if scope is None or _SCOPE[0] == scope:
+        return
+    if _SCOPE[0] is not None and release:
+        module, _, function = release.partition(":")
+        getattr(importlib.import_module(module), function)()
+    memory.give_back()
+    memory.reset_peak()
+    _SCOPE[0] = scope
+
+
+class Scoped:
+    """`fn(item)` run inside a scope; returns (result, pid, peak resident MB of the scope so far)."""
+
+    def __init__(self, fn, scope, release: str):
+        self.fn, self.scope, self.release = fn, scope, release
+
+    def __call__(self, item):
+        enter_scope(self.scope, self.release)
+        out = self.fn(item)
+        memory.trim()   # an item's buffers (frames, encoded episodes) go back before the next one
+        return out, os.getpid(), round(memory.peak_rss_mb(), 1)
+
+
+class Executor:
+    def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None,
+                 release: str = "", recycle_mb: float = RECYCLE_MB, ray_ship_code: bool = True,
+                 ray_retries: int | None = None):
+        if kind not in EXECUTORS:
+            raise PipelineError(f"--executor: unknown executor '{kind}'; expected one of {', '.join(EXECUTORS)}")
+        if workers is not None and workers < 1:
+            raise PipelineError(f"--workers: expected an integer >= 1, got {workers}")
+        self.kind = kind
+        self.workers = workers or default_workers()
+        self.ray_address = ray_address
+        self.ray_ship_code = ray_ship_code
+        self.ray_retries = RAY_RETRIES if ray_retries is None else ray_retries
+        self.deployment = None     # pipeline.ray_cluster.Deployment: what cluster nodes must share (the engine sets it)
+        self._ray = None
+        self._pool = None
+        self.release = release     # the application's "module:function" that drops a scope's resources
+        self._scope = None
+        self._peaks: dict[int, float] = {}
+        self.recycle_mb = recycle_mb
+        self.recycled = 0          # worker pools replaced at a stage boundary (tests, logs)
+
+    def begin(self, scope) -> None:
+        """Start a scope (one stage instance): later map items run in it; peaks are counted afresh."""
+        self._scope = scope
+        self._peaks = {}
+        if self._pool is not None and max(self.worker_rss_mb().values(), default=0.0) > self.recycle_mb:
+            self._close_pool()             # the next map starts fresh workers
+            self.recycled += 1
+        enter_scope(scope, self.release)   # in-process items and the stage body share this process
+
+    def worker_rss_mb(self) -> dict[int, float]:
+        """{pid: resident MB} of the live local worker processes (empty without a pool or /proc)."""
+        procs = getattr(self._pool, "_processes", None) or {}
+        out = {}
+        for pid in list(procs):
+            try:
+                with open(f"/proc/{pid}/status") as fh:
+                    kb = next((int(l.split()[1]) for l in fh if l.startswith("VmRSS:")), None)
+            except (OSError, ValueError):
+                continue
+            if kb is not None:
+                out[pid] = kb / 1024
+        return out
+
+    def peaks_mb(self) -> dict[int, float]:
+        """{pid: peak resident MB} of every process that ran an item of the current scope."""
+        return dict(self._peaks)
+
+    def _record(self, wrapped):
+        out, pid, peak = wrapped
+        self._peaks[pid] = max(self._peaks.get(pid, 0.0), peak)
+        return out
+
+    def map(self, fn, items: list, desc: str = "items") -> list:
+        items = list(items)
+        progress = Progress(desc, len(items))
+        if not items:
+            return []
+        call = Scoped(fn, self._scope, self.release)
+        if self.kind == "ray":
+            if self._ray is None:
+                from pipeline.ray_cluster import RayCluster
+
+                self._ray = RayCluster(self.ray_address, self.workers, self.deployment, self.ray_retries)
+            return self._ray.map(call, items, desc, progress, self._record)
+        if self.workers == 1 or len(items) == 1:
+            out = []
+            for item in items:
+                out.append(self._record(call(item)))
+                progress.update()
+            return out
+        return self._map_processes(call, items, progress)
+
+    def _processes(self):
+        """The warm pool of worker processes (started on first use)."""
+        if self._pool is None:
+            # imported here: a fully cached run never needs them
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            ctx = mp.get_context("spawn")  # fork is unsafe with GL contexts and torch thread pools
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
+                                             initializer=die_with_parent, initargs=(os.getpid(),))
+        return self._pool
+
+    def _map_processes(self, fn, items, progress) -> list:
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        results: list = [None] * len(items)
+        pool = self._processes()
+        pending = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = pending.pop(fut)
+                    results[i] = self._record(fut.result())
+                    progress.update()
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            self._close_pool()   # a failed or broken pool is never reused
+            raise
+        return results
+
+    def _close_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def close(self) -> None:
+        self._close_pool()
+        if self._ray is not None:
+            self._ray.close()
+            self._ray = None

@@ -1,0 +1,1 @@
+"""Command-line tools of `ulap` beside the engine's run/status/verify/show/gc."""

@@ -1,0 +1,1 @@
+"""File formats: observation keys, MCAP episodes, typed CSV tables, rerun recordings."""

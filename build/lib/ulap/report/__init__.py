@@ -1,0 +1,1 @@
+"""Figures, report sections, rendering and verification, and the audit of the paper's claims."""

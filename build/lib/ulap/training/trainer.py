@@ -1,0 +1,189 @@
+"""Training one ULAP predictor by the paper's recipe (App. B "Training").
+
+Smooth-L1 (beta 1) on training-set-standardized actions; AdamW (lr 6e-4, weight decay 0.05 on all
+parameters); batch 96; linear warmup then cosine decay per step (8 warmup epochs of 120 in the paper,
+proportional here); device "auto" trains on CUDA when available (bf16 autocast, as the paper) and
+otherwise on the CPU in FP32 (bf16 autocast measured ~9x slower on a CPU without native bf16); the device used is recorded in the
+member's train_config ("cpu" on a CPU-only machine, so those checkpoints keep their bytes);
+checkpoint selection by validation macro-task standardized RMSE, without refitting.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ulap.predictor.device import DeviceError, resolve_device
+from ulap.predictor.model import ULAP, ULAPConfig
+from ulap.training.checkpoint import CURVE_COLUMNS, TrainedMember, TrainingError
+from ulap.training.dataset import Examples, NormStats, Partition, compute_stats
+from ulap.training.heap import steady_heap
+
+__all__ = ["CURVE_COLUMNS", "TrainConfig", "TrainingError", "check_examples", "lr_at", "masked_smooth_l1",
+           "resolve_device", "train_member"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 120
+    warmup_epochs: float | None = None   # None: 8/120 of the epochs (App. B), proportional
+    batch_size: int = 96
+    lr: float = 6e-4
+    weight_decay: float = 0.05
+    beta: float = 1.0                    # Smooth-L1 beta
+    seed: int = 0
+    threads: int = 2
+    device: str = "auto"                 # "auto": CUDA when torch.cuda.is_available(), else CPU; or "cpu" / "cuda[:N]"
+    eval_batch: int = 256
+
+    def resolved_warmup(self) -> float:
+        return self.epochs * 8 / 120 if self.warmup_epochs is None else float(self.warmup_epochs)
+
+
+def check_examples(examples: Examples, c: ULAPConfig) -> None:
+    """Shapes of the examples against the model config; one-line errors."""
+    fshape = tuple(examples.features.shape[1:])
+    if len(fshape) != 4 or fshape[1] != c.feature_dim:
+        raise TrainingError(f"feature width mismatch: examples have features {fshape} [V, C, g, g], "
+                            f"the model expects C = feature_dim = {c.feature_dim}")
+    if fshape != (c.num_views, c.feature_dim, c.grid, c.grid):
+        raise TrainingError(f"features {fshape} do not match the model's [{c.num_views}, {c.feature_dim}, "
+                            f"{c.grid}, {c.grid}]")
+    if tuple(examples.history.shape[1:]) != (c.horizon, c.action_dim):
+        raise TrainingError(f"history {tuple(examples.history.shape[1:])} does not match the model's "
+                            f"[{c.horizon}, {c.action_dim}]")
+    if examples.proprio.shape[1] != c.proprio_dim:
+        raise TrainingError(f"proprio width {examples.proprio.shape[1]} != model proprio_dim {c.proprio_dim}")
+    if len(examples) and int(examples.task.max()) >= c.num_tasks:
+        raise TrainingError(f"task index {int(examples.task.max())} >= model num_tasks {c.num_tasks}")
+
+
+def _standardize(examples: Examples, rows: np.ndarray, stats: NormStats) -> dict[str, torch.Tensor]:
+    s = stats.arrays()
+    return {
+        "proprio": torch.from_numpy((examples.proprio[rows] - s["proprio_mean"]) / s["proprio_std"]),
+        "history": torch.from_numpy((examples.history[rows] - s["history_mean"]) / s["history_std"]),
+        "target": torch.from_numpy((examples.target[rows] - s["action_mean"]) / s["action_std"]),
+        "mask": torch.from_numpy(examples.mask[rows]),
+        "task": torch.from_numpy(examples.task[rows]),
+    }
+
+
+def masked_smooth_l1(pred, target, mask, beta: float) -> torch.Tensor:
+    per = F.smooth_l1_loss(pred, target, reduction="none", beta=beta) * mask.unsqueeze(-1)
+    return per.sum() / (mask.sum() * pred.shape[-1]).clamp_min(1)
+
+
+def lr_at(step: int, total_steps: int, warmup_steps: int, lr: float) -> float:
+    """Linear warmup then cosine decay to 0 (App. B)."""
+    if step < warmup_steps:
+        return lr * (step + 1) / warmup_steps
+    span = max(1, total_steps - warmup_steps)
+    return lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup_steps) / span)))
+
+
+def evaluate(model: ULAP, examples: Examples, rows: np.ndarray, data: dict, beta: float, batch: int,
+             device: str = "cpu") -> tuple[float, float, dict[int, float]]:
+    """(val loss, macro-task standardized RMSE, per-task RMSE) over `rows`, FP32, eval mode."""
+    model.eval()
+    sq = torch.zeros(len(rows), dtype=torch.float64)
+    cnt = torch.zeros(len(rows), dtype=torch.float64)
+    loss_sum, n_valid = 0.0, 0.0
+    with torch.inference_mode():
+        for i in range(0, len(rows), batch):
+            sl = slice(i, i + batch)
+            feats = torch.from_numpy(examples.features[rows[sl]]).to(device).float()
+            pred, _ = model(feats, data["proprio"][sl].to(device), data["history"][sl].to(device),
+                            data["task"][sl].to(device))
+            pred = pred.float().cpu()
+            m = data["mask"][sl].unsqueeze(-1).float()
+            err = (pred - data["target"][sl]) ** 2 * m
+            sq[sl] = err.sum((1, 2)).double()
+            cnt[sl] = (m.sum((1, 2)) * pred.shape[-1]).double()
+            loss_sum += float((F.smooth_l1_loss(pred, data["target"][sl], reduction="none", beta=beta) * m).sum())
+            n_valid += float(m.sum()) * pred.shape[-1]
+    tasks = data["task"].numpy()
+    per_task = {int(t): math.sqrt(float(sq[tasks == t].sum() / cnt[tasks == t].sum().clamp_min(1)))
+                for t in np.unique(tasks)}
+    macro = float(np.mean(list(per_task.values()))) if per_task else float("nan")
+    return loss_sum / max(n_valid, 1.0), macro, per_task
+
+
+def train_member(examples: Examples, partition: Partition, model_config: ULAPConfig,
+                 train_config: TrainConfig, progress: Callable[[dict], None] | None = None) -> TrainedMember:
+    """Train one predictor on `partition.train`, select the epoch with the lowest validation macro-task
+    standardized RMSE (the last epoch if the validation split is empty)."""
+    c, tc = model_config, train_config
+    check_examples(examples, c)
+    if tc.epochs < 1 or tc.batch_size < 1:
+        raise TrainingError(f"epochs and batch_size must be >= 1, got {tc.epochs}, {tc.batch_size}")
+    stats = compute_stats(examples, partition.train)      # training partition only (App. B)
+    train_rows, val_rows = examples.rows(partition.train), examples.rows(partition.val)
+    train, val = _standardize(examples, train_rows, stats), _standardize(examples, val_rows, stats)
+    try:
+        device = resolve_device(tc.device)
+    except DeviceError as exc:
+        raise TrainingError(str(exc)) from None
+    use_bf16 = device.startswith("cuda")                   # bf16 autocast only on CUDA (App. B)
+    steps_per_epoch = math.ceil(len(train_rows) / tc.batch_size)
+    total_steps = steps_per_epoch * tc.epochs
+    warmup_steps = max(1, round(tc.resolved_warmup() * steps_per_epoch))
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(tc.threads)
+    try:
+        with torch.random.fork_rng(devices=[]), steady_heap():
+            torch.manual_seed(tc.seed)
+            model = ULAP(c).to(device)
+            model.set_dropout_rng(np.random.Generator(np.random.PCG64([tc.seed, 1])))
+            order_rng = np.random.Generator(np.random.PCG64([tc.seed, 2]))
+            opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+            best, best_state, best_epoch, curves, step = math.inf, None, 0, [], 0
+            for epoch in range(1, tc.epochs + 1):
+                t0 = time.perf_counter()
+                model.train()
+                loss_sum, seen = 0.0, 0
+                perm = order_rng.permutation(len(train_rows))
+                for b in range(steps_per_epoch):
+                    sl = perm[b * tc.batch_size:(b + 1) * tc.batch_size]
+                    for group in opt.param_groups:
+                        group["lr"] = lr_at(step, total_steps, warmup_steps, tc.lr)
+                    feats = torch.from_numpy(examples.features[train_rows[sl]]).to(device).float()
+                    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+                        pred, _ = model(feats, train["proprio"][sl].to(device), train["history"][sl].to(device),
+                                        train["task"][sl].to(device))
+                    loss = masked_smooth_l1(pred.float(), train["target"][sl].to(device),
+                                            train["mask"][sl].to(device), tc.beta)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    loss_sum += loss.item() * len(sl)
+                    seen += len(sl)
+                    step += 1
+                train_loss = loss_sum / max(seen, 1)
+                train_seconds = time.perf_counter() - t0
+                if len(val_rows):
+                    val_loss, macro, _ = evaluate(model, examples, val_rows, val, tc.beta, tc.eval_batch, device)
+                else:
+                    val_loss, macro = float("nan"), float("nan")
+                seconds = time.perf_counter() - t0
+                row = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_macro_rmse": macro,
+                       "lr": opt.param_groups[0]["lr"], "seconds": seconds,
+                       "samples_per_s": seen / max(train_seconds, 1e-9)}
+                curves.append(row)
+                if (len(val_rows) and macro < best) or (not len(val_rows) and epoch == tc.epochs):
+                    best, best_epoch = macro, epoch
+                    best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+                if progress is not None:
+                    progress({**row, "epochs": tc.epochs, "selected_epoch": best_epoch})
+    finally:
+        torch.set_num_threads(old_threads)
+    if best_state is None:  # validation never finite: keep the last epoch
+        best_epoch = tc.epochs
+        best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    return TrainedMember(config=c, stats=stats, state_dict=best_state, curves=curves, selected_epoch=best_epoch,
+                         partition=partition, train_config={**asdict(tc), "device": device})  # the device used
