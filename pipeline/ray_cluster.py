@@ -143,9 +143,10 @@ class RayCluster:
             if dep is not None:
                 self._check(dep)
         else:
-            # local cluster: its workers import the same project modules as this process
+            # a local Ray of its own ("local": without it, ray.init joins any cluster `ray start` left running
+            # on this machine); its workers import the same project modules as this process
             env_vars["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
-            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
+            ray.init(address="local", num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": env_vars})
             self.started = True
         self._remote = ray.remote(num_cpus=1, max_retries=self.retries)(_call)

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "414b61da83bbfb61470a2b1024bbf075463d46d9ee7383f9de978f9b6ba02655")
+PINNED = (4, "32a0c3873378cb7b0d33c2cdc59c0caf071844fed74429cdc75a9876adb98fd6")
 
 
 def shaping_hash() -> str:

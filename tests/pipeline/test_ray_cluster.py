@@ -94,10 +94,15 @@ def deployment(store: Path, ship: bool, code_root: Path = ROOT) -> Deployment:
 
 
 @pytest.mark.slow
-def test_a_local_ray_started_by_the_pipeline_maps_in_item_order(by_value):
+def test_a_local_ray_started_by_the_pipeline_maps_in_item_order(ray_cluster, by_value):
+    """Its own local Ray, even with a `ray start` cluster running on this machine (which a bare
+    `ray.init()` would join, and refuse `num_cpus` for)."""
     ex = Executor("ray", workers=2)
     try:
         assert ex.map(square_slowly, [{"x": x, "sleep": 0.0} for x in range(7)]) == [x * x for x in range(7)]
+        import ray
+
+        assert ray.cluster_resources().get("CPU") == 2 and "second" not in ray.cluster_resources()
     finally:
         ex.close()
 
