@@ -3,6 +3,7 @@ installs. Every declared dependency is pinned in the lock, and every pin satisfi
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -77,9 +78,15 @@ def test_the_listed_packages_are_the_packages_on_disk():
 
 
 def _build_wheel(tmp_path: Path) -> Path:
-    out = tmp_path / "wheel"
+    """The wheel, built from a copy of the sources: setuptools writes build/ beside pyproject.toml, which
+    must not land in the checkout (nor a stale build/ there leak into the wheel)."""
+    src, out = tmp_path / "src", tmp_path / "wheel"
+    skip = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for name in ("pipeline", "stages", "ulap", "manifests"):
+        shutil.copytree(ROOT / name, src / name, ignore=skip)
+    shutil.copy2(ROOT / "pyproject.toml", src / "pyproject.toml")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                    "-w", str(out), str(ROOT)], check=True, capture_output=True, text=True, timeout=600)
+                    "-w", str(out), str(src)], check=True, capture_output=True, text=True, timeout=600)
     (wheel,) = out.glob("vla_ulap-*.whl")
     return wheel
 

@@ -1,1 +1,0 @@
-"""Tables from episodes: statistics, summaries, costs and energy, the fleet planner, offline replay."""

@@ -1,1 +1,0 @@
-"""File formats: observation keys, MCAP episodes, typed CSV tables, rerun recordings."""

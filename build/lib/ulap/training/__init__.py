@@ -1,1 +1,0 @@
-"""Training ULAP: examples, episode-level splits, normalization statistics, the trainer (paper §3, App. B)."""
