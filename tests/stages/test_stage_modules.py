@@ -63,13 +63,27 @@ def _sha(path: Path) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("stage,chain", CASES)
 def test_stage_module_reproduces_its_artifact(stage, chain, store, tmp_path):
+    reproduce(stage, chain, store, tmp_path / "out")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("order", [("encode", "train"), ("train", "encode")])
+def test_two_stages_in_one_process_reproduce_their_artifacts_in_either_order(order, store, tmp_path):
+    """No stage leaves process-global state (torch threads, RNG, dtype) that changes the next one's bytes:
+    encode and train, one after the other in this process, both ways round (F1 was encode's thread count
+    changing train's risk calibration)."""
+    for stage in order:
+        reproduce(stage, "", store, tmp_path / stage)
+
+
+def reproduce(stage: str, chain: str, store: Path, out: Path) -> None:
+    """Run the stage module on the store's recorded inputs into `out`; assert it matches the artifact."""
     from stages.app import STAGES as DAG
 
     spec = next(s for s in DAG if s.name == stage)
     latest = store / stage / (f"latest-smoke@{chain}.json" if chain else "latest-smoke.json")
     meta = _meta(store, stage, json.loads(latest.read_text())["key"])
     inputs = {label: _input(store, label, key) for label, key in meta["input_keys"].items()}
-    out = tmp_path / "out"
     out.mkdir()
     ctx = Context(stage=stage, out=out, params=params_view(meta["parts"]["params"], stage),
                   manifest=ManifestGuard(_Named(meta["manifest"]), stage, spec.reads_manifest_name),
