@@ -2,7 +2,6 @@
 every ensemble member (paper App. B "Optional ensemble"). One episode per item; float16 on disk."""
 from __future__ import annotations
 
-import tempfile
 
 import numpy as np
 
@@ -22,7 +21,7 @@ def encoder_for(name: str, grid: int, backend: str, theia_path: str = ""):
         kwargs = {"grid": grid, **({"source": theia_path} if name == "theia-tiny" and theia_path else {})}
         enc = make_encoder(name, **kwargs)
         if backend == "onnx":
-            return OnnxEncoder(enc, tempfile.mkdtemp(prefix="ulap-encoder-"), threads=1, batch=BATCH)
+            return OnnxEncoder(enc, None, threads=1, batch=BATCH)
         enc.batch = BATCH
         return enc
     def build_at_one_thread():   # the ONNX export folds constants with torch: fix the thread count

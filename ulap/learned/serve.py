@@ -18,7 +18,6 @@ shared (inference runs in eval mode without gradients), the episode's task is it
 from __future__ import annotations
 
 import copy
-import tempfile
 import threading
 from pathlib import Path
 
@@ -44,7 +43,7 @@ def frozen_encoder(ckpt: BaseCheckpoint):
                                     ckpt.theia_path else {})}
     enc = make_encoder(ckpt.encoder, **kwargs)
     if ckpt.backend == "onnx":
-        return OnnxEncoder(enc, tempfile.mkdtemp(prefix="ulap-base-encoder-"), threads=1, batch=ENCODER_BATCH)
+        return OnnxEncoder(enc, None, threads=1, batch=ENCODER_BATCH)
     if ckpt.backend != "torch":
         raise BaseError(f"{ckpt.directory}: encoder.backend: expected 'torch' or 'onnx', got {ckpt.backend!r}")
     enc.batch = ENCODER_BATCH

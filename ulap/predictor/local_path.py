@@ -12,16 +12,19 @@ two sessions back to back were ~2x slower here because each pool's idle spinning
 handles 2-D weights: the predictors' MatMul/Gemm weights quantized to int8, encoder left float32).
 Device (`device=`): `auto` runs on CUDA when torch.cuda.is_available() (torch backend; the onnx backend
 when ONNX Runtime has its CUDA provider, else it stays on the CPU), `cpu`, or `cuda[:N]` (an error
-where unavailable; onnx-int8 is CPU only); float32 on either device. Files are exported
-deterministically into the caller's directory (no global caches). Tolerances vs the torch reference
+where unavailable; onnx-int8 is CPU only); float32 on either device. Graphs are exported
+deterministically into the caller's directory, or, without one, into a temporary folder that is removed
+once ONNX Runtime has loaded them (no global caches, nothing left behind). Tolerances vs the torch reference
 (tested) on the averaged, clipped actions before gripper binarization: ONNX_TOLERANCE (float32) and
 INT8_TOLERANCE (int8), absolute, in action units.
 `OnnxEncoder` is the same float32 encoder graph with a dynamic batch, for caching features in bulk.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import io
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -117,6 +120,18 @@ def onnx_has_cuda() -> bool:
     return "CUDAExecutionProvider" in ort.get_available_providers()
 
 
+@contextlib.contextmanager
+def export_folder(directory):
+    """`directory` (created, kept), or for None a temporary folder removed on exit: a session holds its
+    graph in memory once built, so the exported file need not outlive it."""
+    if directory is not None:
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        yield Path(directory)
+        return
+    with tempfile.TemporaryDirectory(prefix="ulap-onnx-") as tmp:
+        yield Path(tmp)
+
+
 def _session(path: Path, threads: int, device: str = "cpu"):
     import onnxruntime as ort
 
@@ -131,16 +146,17 @@ def _session(path: Path, threads: int, device: str = "cpu"):
 
 class OnnxEncoder:
     """ONNX Runtime version of a FrozenEncoder (same `encode`, `name`, `feature_dim`, `grid`), for bulk
-    feature caching; the graph is written to `directory/encoder.onnx`."""
+    feature caching; the graph is written to `directory/encoder.onnx` (None: a temporary folder, removed
+    once the session is built)."""
 
-    def __init__(self, encoder: FrozenEncoder, directory, threads: int = 2, batch: int = 8):
+    def __init__(self, encoder: FrozenEncoder, directory=None, threads: int = 2, batch: int = 8):
         self.name, self.feature_dim, self.grid, self.batch = encoder.name, encoder.feature_dim, encoder.grid, batch
         self.reference = encoder
-        path = Path(directory) / "encoder.onnx"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _export(encoder.module, (torch.zeros(2, 3, 224, 224),), ["images"], ["features"], path,
-                dynamic_axes={"images": {0: "n"}, "features": {0: "n"}})
-        self.session = _session(path, threads)
+        with export_folder(directory) as folder:
+            path = folder / "encoder.onnx"
+            _export(encoder.module, (torch.zeros(2, 3, 224, 224),), ["images"], ["features"], path,
+                    dynamic_axes={"images": {0: "n"}, "features": {0: "n"}})
+            self.session = _session(path, threads)
 
     def encode(self, images) -> np.ndarray:
         arr = check_images(images)
@@ -201,12 +217,11 @@ class LocalPredictor:
                 module = copy.deepcopy(module)
             self.graph = LocalGraph(copy.deepcopy(encoder.module), module).eval().to(resolved)
         self.session = None
-        if backend != "torch":
-            if onnx_dir is None:
-                raise FastPathError(f"backend {backend!r} needs onnx_dir (a directory to write the exported graph)")
-            paths = export_onnx(encoder, self.ensemble, onnx_dir, int8=backend == "onnx-int8", members=members)
-            self.session = _session(paths["local_int8" if backend == "onnx-int8" else "local"], self.threads,
-                                    resolved)
+        if backend != "torch":   # onnx_dir None: exported into a temporary folder, removed once loaded
+            with export_folder(onnx_dir) as folder:
+                paths = export_onnx(encoder, self.ensemble, folder, int8=backend == "onnx-int8", members=members)
+                self.session = _session(paths["local_int8" if backend == "onnx-int8" else "local"], self.threads,
+                                        resolved)
 
     def _pixels(self, images) -> np.ndarray:
         arr = check_images(images, "images")

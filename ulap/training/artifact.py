@@ -7,7 +7,6 @@ when the split had validation episodes).
 from __future__ import annotations
 
 import json
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -75,16 +74,15 @@ class TrainInfo:
 def load_local_predictor(train_dir, members: int, backend: str, threads: int, layout=None) -> LocalPredictor:
     """The first `members` trained members with their frozen encoder as a LocalPredictor. `layout` (the
     env's ActionLayout) gives the bounds and gripper dims chunks are combined with (App. B); None:
-    robosuite's [-1, 1] with the last dim the gripper. ONNX backends export into a temporary folder
-    at `threads` torch threads (the export folds constants with torch, whose results depend on it)."""
+    robosuite's [-1, 1] with the last dim the gripper. ONNX backends export into a temporary folder,
+    removed once loaded, at `threads` torch threads (the export folds constants with torch, whose results depend on it)."""
     info = TrainInfo.read(train_dir)
     if not 1 <= members <= info.members:
         raise TrainingError(f"{Path(train_dir) / INFO}: {members} member(s) requested, the artifact has {info.members}")
     with torch_threads(threads):
         loaded = [load_member(Path(train_dir) / f"members/{k}") for k in range(members)]
         encoder = make_encoder(info.encoder, grid=info.grid, **info.encoder_kwargs)
-        onnx_dir = tempfile.mkdtemp(prefix="ulap-local-") if backend != "torch" else None
-        return LocalPredictor(encoder, loaded, backend=backend, threads=threads, onnx_dir=onnx_dir,
+        return LocalPredictor(encoder, loaded, backend=backend, threads=threads,
                               **({"layout": layout} if layout is not None else {}))
 
 

@@ -1,5 +1,6 @@
 """Batch-1 local path: shared encoding, ONNX export determinism, ONNX-vs-torch tolerance, input errors."""
 import hashlib
+import tempfile
 
 import numpy as np
 import pytest
@@ -95,9 +96,21 @@ def test_onnx_encoder_matches_torch_encoder(tmp_path, encoder):
     assert np.max(np.abs(out - encoder.encode(images))) <= 1e-3
 
 
+def test_onnx_graphs_without_a_folder_leave_no_file_behind(tmp_path, monkeypatch, encoder, members):
+    """Without a directory the graph goes to a temporary folder that is removed once the session holds
+    it (workers build these per process: left behind, they filled /tmp with 9 MB copies)."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    images, state, hist = _obs()
+    lp = LocalPredictor(encoder, members, backend="onnx", threads=1)
+    enc = OnnxEncoder(encoder, None, threads=1, batch=2)
+    assert list(tmp_path.iterdir()) == []
+    kept = LocalPredictor(encoder, members, backend="onnx", threads=1, onnx_dir=tmp_path / "kept")
+    assert [p.name for p in (tmp_path / "kept").iterdir()] == ["local.onnx"]
+    np.testing.assert_array_equal(lp.predict(images, state, hist, 0)[0], kept.predict(images, state, hist, 0)[0])
+    assert enc.encode(images[:1]).shape == (1, 192, 7, 7)
+
+
 def test_fastpath_input_errors(encoder, members):
-    with pytest.raises(FastPathError, match="onnx_dir"):
-        LocalPredictor(encoder, members, backend="onnx")
     with pytest.raises(FastPathError, match="backend"):
         LocalPredictor(encoder, members, backend="tensorrt")
     with pytest.raises(FastPathError, match="feature width mismatch"):
