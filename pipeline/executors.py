@@ -10,8 +10,9 @@ later map call of the same stage instead of being rebuilt per call. Each map run
 calls the application's `release` hook (its caches let go of the previous stage's resources), hands
 freed memory back to the system and starts a new peak-memory window, so a worker holds one stage's
 resources at a time and reports its peak resident memory per stage (`peaks_mb()`). What a process
-cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope local
-workers resident above `recycle_mb` are replaced by fresh ones. Ray (a local one or an existing
+cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope, and
+before an item runs in the calling process while they idle, local workers resident above `recycle_mb`
+are let go (the next map starts fresh ones). Ray (a local one or an existing
 cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
 """
 from __future__ import annotations
@@ -115,9 +116,7 @@ class Executor:
         """Start a scope (one stage instance): later map items run in it; peaks are counted afresh."""
         self._scope = scope
         self._peaks = {}
-        if self._pool is not None and max(self.worker_rss_mb().values(), default=0.0) > self.recycle_mb:
-            self._close_pool()             # the next map starts fresh workers
-            self.recycled += 1
+        self._shed_idle_workers()          # the next map starts fresh workers
         enter_scope(scope, self.release)   # in-process items and the stage body share this process
 
     def worker_rss_mb(self) -> dict[int, float]:
@@ -156,12 +155,22 @@ class Executor:
                 self._ray = RayCluster(self.ray_address, self.workers, self.deployment, self.ray_retries)
             return self._ray.map(call, items, desc, progress, self._record)
         if self.workers == 1 or len(items) == 1:
+            self._shed_idle_workers()
             out = []
             for item in items:
                 out.append(self._record(call(item)))
                 progress.update()
             return out
         return self._map_processes(call, items, progress)
+
+    def _shed_idle_workers(self) -> None:
+        """Before an item runs in this process, close a warm pool whose workers hold more than
+        `recycle_mb`: they would sit idle beside it holding their stage's resources (a learned base's
+        behaviour cloning ran in the main process beside two 1.4 GB simulator workers), and the next
+        scope would replace them anyway."""
+        if self._pool is not None and max(self.worker_rss_mb().values(), default=0.0) > self.recycle_mb:
+            self._close_pool()
+            self.recycled += 1
 
     def _processes(self):
         """The warm pool of worker processes (started on first use)."""

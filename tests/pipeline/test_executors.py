@@ -99,6 +99,23 @@ def test_workers_grown_past_the_bound_are_replaced_at_the_next_scope():
     assert ex.recycled == 1 and small and fresh and not fresh & before
 
 
+def test_an_in_process_item_does_not_run_beside_idle_workers_above_the_bound():
+    ex = Executor("local", 2, release=f"{__name__}:release_held", recycle_mb=400)
+    try:
+        ex.begin("stage")
+        ex.map(pid_of, list(range(4)))
+        ex.map(pid_of, [0])                            # small workers: kept while it runs here
+        assert ex.recycled == 0 and ex._pool is not None
+        ex.map(hold_forever, [600] * 2)
+        busy = set(ex.worker_rss_mb())
+        (here,) = ex.map(pid_of, [0])                  # one item: this process, the fat pool let go first
+        assert here[1] == os.getpid() and ex.recycled == 1 and ex._pool is None and ex.worker_rss_mb() == {}
+        again = {p for _, p in ex.map(pid_of, list(range(4)))}   # the next fan-out starts fresh workers
+    finally:
+        ex.close()
+    assert again and not again & busy and os.getpid() not in again
+
+
 _FOREVER: list = []
 
 
