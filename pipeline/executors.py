@@ -11,8 +11,9 @@ calls the application's `release` hook (its caches let go of the previous stage'
 freed memory back to the system and starts a new peak-memory window, so a worker holds one stage's
 resources at a time and reports its peak resident memory per stage (`peaks_mb()`). What a process
 cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope, and
-before an item runs in the calling process while they idle, local workers resident above `recycle_mb`
-are let go (the next map starts fresh ones). Ray (a local one or an existing
+before a map of one item, local workers resident above `recycle_mb` are let go (the next map starts
+fresh ones). With more than one worker every item runs in a worker, a lone one too, so the calling
+process, which lives for the whole run, does not grow with the items' work. Ray (a local one or an existing
 cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
 """
 from __future__ import annotations
@@ -154,20 +155,23 @@ class Executor:
 
                 self._ray = RayCluster(self.ray_address, self.workers, self.deployment, self.ray_retries)
             return self._ray.map(call, items, desc, progress, self._record)
-        if self.workers == 1 or len(items) == 1:
-            self._shed_idle_workers()
+        if self.workers == 1:
             out = []
             for item in items:
                 out.append(self._record(call(item)))
                 progress.update()
             return out
+        if len(items) == 1:
+            # a lone item (a behaviour cloning, a latency measurement) runs in a worker, not here: what
+            # it leaves behind (allocator pages, libraries) goes when that worker is recycled, while the
+            # calling process lives for the whole run
+            self._shed_idle_workers()
         return self._map_processes(call, items, progress)
 
     def _shed_idle_workers(self) -> None:
-        """Before an item runs in this process, close a warm pool whose workers hold more than
-        `recycle_mb`: they would sit idle beside it holding their stage's resources (a learned base's
-        behaviour cloning ran in the main process beside two 1.4 GB simulator workers), and the next
-        scope would replace them anyway."""
+        """Before a lone item, close a warm pool whose workers hold more than `recycle_mb`: one of them
+        would run it beside the other idling on its stage's resources (a learned base's behaviour cloning
+        beside a 1.4 GB simulator worker), and the next scope would replace them anyway."""
         if self._pool is not None and max(self.worker_rss_mb().values(), default=0.0) > self.recycle_mb:
             self._close_pool()
             self.recycled += 1

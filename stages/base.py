@@ -3,7 +3,7 @@
 Scripted-teacher demonstrations on `base.demo_set` initial states (MCAP per episode, as `collect` writes
 them), their features from the base's own frozen encoder (base.encoder / grid / backend; float16
 safetensors as `encode` writes them), and behaviour cloning of the base on the successful ones, as a job
-that reads those files (the executor's: in process for a single item). Any other collect.policy writes only base.json
+that reads those files (in a worker, or in process with --workers 1). Any other collect.policy writes only base.json
 {"enabled": false}: the chain's VLA is a scripted teacher or a remote server.
 """
 from __future__ import annotations

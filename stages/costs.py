@@ -41,7 +41,7 @@ def run(ctx):
     act_item = ({"act_dir": str(act.path), "encoder": {"name": enc["encoder"], "grid": enc["grid"],
                                                        "backend": enc["backend"], "theia_path": enc["theia_path"]}}
                 if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
-    # as one executor job (a single item runs in this process; see README "Memory")
+    # as one executor job (in a worker, which goes with what it loaded; README "Memory")
     (measured,) = ctx.map(measure, [{**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
                         "history_length": info.horizon,   # train.horizon
                         "policy": base_policy(ctx), "train_dir": str(ctx.input("train").path),

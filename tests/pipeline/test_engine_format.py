@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "e57ba3c3aa3fa8328f742aec12e6b5f7630f4b606ac349a1f83bc8a971afafd9")
+PINNED = (4, "0a0a023aeb819f84ed811098be1bcf336f4d73e4a680aae609ea164af1f360aa")
 
 
 def shaping_hash() -> str:

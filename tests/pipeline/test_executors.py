@@ -99,21 +99,28 @@ def test_workers_grown_past_the_bound_are_replaced_at_the_next_scope():
     assert ex.recycled == 1 and small and fresh and not fresh & before
 
 
-def test_an_in_process_item_does_not_run_beside_idle_workers_above_the_bound():
+def test_a_lone_item_runs_in_a_fresh_worker_not_beside_idle_ones_above_the_bound():
     ex = Executor("local", 2, release=f"{__name__}:release_held", recycle_mb=400)
     try:
         ex.begin("stage")
-        ex.map(pid_of, list(range(4)))
-        ex.map(pid_of, [0])                            # small workers: kept while it runs here
-        assert ex.recycled == 0 and ex._pool is not None
+        small = {p for _, p in ex.map(pid_of, list(range(4)))}
+        (lone,) = ex.map(pid_of, [0])                  # small workers: kept, and one of them runs it
+        assert ex.recycled == 0 and lone[1] in small and lone[1] != os.getpid()
         ex.map(hold_forever, [600] * 2)
         busy = set(ex.worker_rss_mb())
-        (here,) = ex.map(pid_of, [0])                  # one item: this process, the fat pool let go first
-        assert here[1] == os.getpid() and ex.recycled == 1 and ex._pool is None and ex.worker_rss_mb() == {}
-        again = {p for _, p in ex.map(pid_of, list(range(4)))}   # the next fan-out starts fresh workers
+        (lone,) = ex.map(pid_of, [0])                  # the fat pool is let go first
+        assert ex.recycled == 1 and lone[1] not in busy | {os.getpid()}
+        assert set(ex.worker_rss_mb()) == {lone[1]}    # one fresh worker for one item
     finally:
         ex.close()
-    assert again and not again & busy and os.getpid() not in again
+
+
+def test_one_worker_runs_every_item_in_the_calling_process():
+    ex = Executor("local", 1)
+    try:
+        assert {p for _, p in ex.map(pid_of, [0, 1])} == {os.getpid()} and ex._pool is None
+    finally:
+        ex.close()
 
 
 _FOREVER: list = []
