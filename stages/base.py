@@ -35,30 +35,8 @@ def run(ctx):
         ctx.count("enabled", 0)
         return
     tasks = list(bench["tasks"])
-    items = [dict(i, stride=base["stride"]) for i in
-             episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
-    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations", group=by_task), "demos")
-    COLLECT_EPISODES.write(ctx.output("demos.csv"), rows)
-    ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
-    ctx.check("demonstrations", len(tasks) * base["demos"], len(rows))
-    for suite, members in teacher_suites(bench).items():
-        mine = [r for r in rows if r["task"] in members]
-        rate = sum(r["success"] for r in mine) / len(mine)
-        ctx.count(f"demo_success_rate/{suite}", round(rate, 6))
-
-    ok = [r for r in rows if r["success"] == 1]
-    feats = ctx.map(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
-                                      "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
-                    desc="demonstration features")
-    feature_rows = []
-    for r, f in zip(ok, feats):
-        ctx.check(f"frames of {r['init_id']}", r["frames"], len(f["frame_steps"]))
-        rel = r["file"].replace("demos/", "demo_features/", 1).replace(".mcap", ".safetensors")
-        save_file(f, str(ctx.output(rel)))
-        feature_rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(f["frame_steps"]),
-                             "steps": len(f["actions"])})
-    del feats
-    FEATURES.write(ctx.output("demo_features.csv"), feature_rows)
+    ok = _demonstrations(ctx, p)
+    feature_rows = _demo_features(ctx, ok, enc)
     settings = BaseTrainSettings(epochs=base["epochs"], batch_size=base["batch_size"], lr=base["lr"],
                                  weight_decay=base["weight_decay"], kl_weight=base["kl_weight"], seed=base["seed"],
                                  threads=base["threads"], max_train_examples=base["max_train_examples"])
@@ -76,7 +54,47 @@ def run(ctx):
     ctx.output("timing.json").write_text(json.dumps({"train_seconds": res["seconds"], "epoch_seconds":
                                                      [r["seconds"] for r in trained.curves]}, indent=1) + "\n")
     ctx.mark_volatile("timing.json")
+    _check_saved_base(ctx, res, ok)
 
+
+def _demonstrations(ctx, p: dict) -> list[dict]:
+    """Teacher demonstrations on the `base.demo_set` states (demos/, demos.csv, initial_states.json) and
+    the teacher's success per suite; returns the successful episodes' rows."""
+    bench, base = p["benchmark"], p["base"]
+    items = [dict(i, stride=base["stride"]) for i in
+             episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
+    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations", group=by_task), "demos")
+    COLLECT_EPISODES.write(ctx.output("demos.csv"), rows)
+    ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
+    ctx.check("demonstrations", len(bench["tasks"]) * base["demos"], len(rows))
+    for suite, members in teacher_suites(bench).items():
+        mine = [r for r in rows if r["task"] in members]
+        rate = sum(r["success"] for r in mine) / len(mine)
+        ctx.count(f"demo_success_rate/{suite}", round(rate, 6))
+    return [r for r in rows if r["success"] == 1]
+
+
+def _demo_features(ctx, ok: list[dict], enc: dict) -> list[dict]:
+    """The base's own frozen-encoder features of the successful demonstrations (demo_features/,
+    demo_features.csv); returns the table's rows."""
+    feats = ctx.map(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
+                                      "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
+                    desc="demonstration features")
+    feature_rows = []
+    for r, f in zip(ok, feats):
+        ctx.check(f"frames of {r['init_id']}", r["frames"], len(f["frame_steps"]))
+        rel = r["file"].replace("demos/", "demo_features/", 1).replace(".mcap", ".safetensors")
+        save_file(f, str(ctx.output(rel)))
+        feature_rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(f["frame_steps"]),
+                             "steps": len(f["actions"])})
+    del feats
+    FEATURES.write(ctx.output("demo_features.csv"), feature_rows)
+    return feature_rows
+
+
+def _check_saved_base(ctx, res: dict, ok: list[dict]) -> None:
+    """The saved checkpoint read back against the training's own numbers, and the stage's counts."""
+    base, trained = ctx.params["base"], res["trained"]
     again = load_base(ctx.out)
     ctx.check("base stats from the training partition", res["stats"], again.trained.stats.to_dict())
     best = selected_row(trained.curves, "val_l1")

@@ -32,23 +32,7 @@ def run(ctx):
     all_rows = EPISODES.read(ctx.input("evaluate").file("episodes.csv"))
     rows = [r for r in all_rows if r["family"] not in OWN_LOCAL_PATH]  # their local path is not ULAP
     info = TrainInfo.read(ctx.input("train").path)
-    init = json.loads(ctx.input("audit").file("eval_states.json").read_text())[0]
-    bench, ev = ctx.params["benchmark"], ctx.params["evaluate"]
-    members = sorted({1, info.members})   # the single predictor and the K-member ensemble
-    act = ctx.input("act")
-    act_on = bool(json.loads(act.file("act.json").read_text()).get("enabled"))
-    enc = ctx.params["encode"]
-    act_item = ({"act_dir": str(act.path), "encoder": {"name": enc["encoder"], "grid": enc["grid"],
-                                                       "backend": enc["backend"], "theia_path": enc["theia_path"]}}
-                if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
-    # as one executor job (in a worker, which goes with what it loaded; README "Memory")
-    (measured,) = ctx.map(measure, [{**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
-                        "history_length": info.horizon,   # train.horizon
-                        "policy": base_policy(ctx), "train_dir": str(ctx.input("train").path),
-                        "members": members, "backend": ev["backend"], "threads": ev["threads"],
-                        "task_index": info.task_index(init["task"]),
-                        "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],
-                                   "calls_per_block": p["calls_per_block"]}}], desc="latencies")
+    measured = _measure(ctx, info)
     ctx.output("measured.json").write_text(json.dumps(measured, indent=1, sort_keys=True) + "\n")
     out, used = [], {}
     for name in p["profiles"]:
@@ -83,8 +67,36 @@ def run(ctx):
     compared = comparison_cost_rows(all_rows, comparison)
     COMPARISON_COSTS.write(ctx.output("comparison_costs.csv"), compared)
     out = out + compared
-    # recompute every time per success from its primitives (App. B): mean over successful episodes, each
-    # local path at the device of its member count, risk-only ULAP passes (App. D) as local calls
+    _check_time_per_success(ctx, out, used, all_rows)
+    ctx.count("profiles", len(p["profiles"]))
+    ctx.count("rows", len(out))
+
+
+def _measure(ctx, info: TrainInfo) -> dict:
+    """This machine's VLA and local-path latencies (ULAP single and ensemble, ACT's where the chain
+    trained it) on the first eval state, as one executor job (in a worker, which goes with what it
+    loaded; README "Memory")."""
+    p, bench, ev, enc = ctx.params["costs"], ctx.params["benchmark"], ctx.params["evaluate"], ctx.params["encode"]
+    init = json.loads(ctx.input("audit").file("eval_states.json").read_text())[0]
+    members = sorted({1, info.members})   # the single predictor and the K-member ensemble
+    act = ctx.input("act")
+    act_on = bool(json.loads(act.file("act.json").read_text()).get("enabled"))
+    act_item = ({"act_dir": str(act.path), "encoder": {"name": enc["encoder"], "grid": enc["grid"],
+                                                       "backend": enc["backend"], "theia_path": enc["theia_path"]}}
+                if act_on else {})   # ACT's local path measured beside ULAP's (paper App. B)
+    (measured,) = ctx.map(measure, [{**act_item, "init": init, "camera_size": bench["camera_size"], "chunk_length": bench["chunk_length"],
+                        "history_length": info.horizon,   # train.horizon
+                        "policy": base_policy(ctx), "train_dir": str(ctx.input("train").path),
+                        "members": members, "backend": ev["backend"], "threads": ev["threads"],
+                        "task_index": info.task_index(init["task"]),
+                        "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],
+                                   "calls_per_block": p["calls_per_block"]}}], desc="latencies")
+    return measured
+
+
+def _check_time_per_success(ctx, out: list[dict], used: dict, all_rows: list[dict]) -> None:
+    """Every time per success recomputed from its primitives (App. B): mean over successful episodes,
+    each local path at the device of its member count, risk-only ULAP passes (App. D) as local calls."""
     for r in out:
         prof = used[r["profile"]]
         succ = [e for e in all_rows if e["condition"] == r["condition"] and e["success"] == 1 and not e["infra_failure"]]
@@ -96,5 +108,3 @@ def run(ctx):
         t = sum(e["vla_calls"] * prof.vla.time_s + (e["local_calls"] + e["risk_evals"]) * dev.time_s
                 for e in succ) / len(succ)
         ctx.check(f"time per success {r['profile']}/{r['condition']}", t, float(r["time_per_success_s"]), tol=1e-9)
-    ctx.count("profiles", len(p["profiles"]))
-    ctx.count("rows", len(out))

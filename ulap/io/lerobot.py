@@ -173,6 +173,9 @@ def _struct_images(col: list[bytes]) -> pa.Array:
                     type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
 
 
+CAMERAS = {PRIMARY: IMAGE, WRIST: WRIST_IMAGE}     # LeRobot image key -> our observation key
+
+
 def write_dataset(episodes: list[ExportEpisode], out: Path, *, fps: int, media: str = "auto",
                   robot_type: str = "panda") -> dict:
     """Write `episodes` as a LeRobot v3.0 dataset in `out` (created; must be empty or absent).
@@ -180,6 +183,49 @@ def write_dataset(episodes: list[ExportEpisode], out: Path, *, fps: int, media: 
     media: "images" (encoded bytes in the parquet), "video" (mp4 per camera; needs ffmpeg) or
     "auto" (video when an ffmpeg executable is found, else images). Returns a summary dict."""
     out = Path(out)
+    ffmpeg = _media(out, media)
+    use_video = ffmpeg is not None
+    episodes = [e for e in episodes if len(e.episode["actions"])]   # a LeRobot episode has >= 1 frame
+    if not episodes:
+        raise DatasetError(f"{out}: no episode with at least one step to export")
+
+    tasks: dict[str, int] = {}
+    for e in episodes:
+        tasks.setdefault(e.instruction, len(tasks))
+    cols: dict[str, list] = {k: [] for k in (STATE, ACTION, PRIMARY, WRIST, SOURCE, SUCCESS, DONE, RECORDED,
+                                             *DEFAULT_KEYS)}
+    ep_rows, video_frames, size = [], {k: [] for k in CAMERAS}, None
+    index = 0
+    for ei, e in enumerate(episodes):
+        T = len(e.episode["actions"])
+        steps, size = _checked_episode(ei, e, size)
+        _append_frames(cols, video_frames if use_video else None, ei, e, steps, index, tasks[e.instruction], fps)
+        ep_rows.append(_episode_row(ei, e, steps, index, cols, fps, use_video))
+        index += T
+
+    features, video_info = _features(size, out, fps, ffmpeg, video_frames)
+    data_path = out / DATA_PATH.format(chunk_index=0, file_index=0)
+    data_path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(_data_table(features, cols), data_path)
+
+    ep_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(ep_rows), ep_path)
+    _write_tasks(out / TASKS_PATH, tasks)
+
+    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
+            "total_frames": index, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB, "fps": int(fps),
+            "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if use_video else None, "features": features}
+    (out / INFO_PATH).write_text(json.dumps(info, indent=4) + "\n")
+    (out / STATS_PATH).write_text(json.dumps(_dataset_stats(cols, episodes), indent=4) + "\n")
+    return {"episodes": len(episodes), "frames": index, "tasks": len(tasks), "media": "video" if use_video else "images",
+            "codec": next(iter(video_info.values()))["video.codec"] if video_info else None}
+
+
+def _media(out: Path, media: str) -> str | None:
+    """The ffmpeg executable the export encodes videos with, or None for images in the parquet."""
     if out.exists() and any(out.iterdir()):
         raise DatasetError(f"{out}: output directory is not empty")
     if media not in ("auto", "images", "video"):
@@ -188,97 +234,105 @@ def write_dataset(episodes: list[ExportEpisode], out: Path, *, fps: int, media: 
     if media == "video" and ffmpeg is None:
         raise DatasetError("media video: no ffmpeg executable (set ULAP_FFMPEG, put ffmpeg on PATH, "
                            "or install imageio-ffmpeg)")
-    use_video = ffmpeg is not None
-    episodes = [e for e in episodes if len(e.episode["actions"])]   # a LeRobot episode has >= 1 frame
-    if not episodes:
-        raise DatasetError(f"{out}: no episode with at least one step to export")
-    cams = {PRIMARY: IMAGE, WRIST: WRIST_IMAGE}
+    return ffmpeg
 
-    tasks: dict[str, int] = {}
-    for e in episodes:
-        tasks.setdefault(e.instruction, len(tasks))
-    cols: dict[str, list] = {k: [] for k in (STATE, ACTION, PRIMARY, WRIST, SOURCE, SUCCESS, DONE, RECORDED,
-                                             *DEFAULT_KEYS)}
-    ep_rows, video_frames, size = [], {k: [] for k in cams}, None
-    index = 0
-    for ei, e in enumerate(episodes):
-        ep = e.episode
-        T = len(ep["actions"])
-        where = f"episode {ei} ({ep['metadata'].get('init_id', '?')})"
-        steps = [int(s) for s in ep["frame_steps"]]
-        if not steps or steps[0] != 0:
-            raise DatasetError(f"{where}: no camera frame recorded at step 0")
-        st_steps = [int(s) for s in ep["state_steps"]]
-        if st_steps[:T] != list(range(T)):
-            raise DatasetError(f"{where}: /state must hold every step 0..{T - 1}, has {len(st_steps)} steps")
-        enc = {k: ep[v + "_encoded"] for k, v in cams.items()}
-        for k in cams:
-            dims = Image.open(io.BytesIO(enc[k][0])).size
-            size = size or (dims[1], dims[0])
-            if (dims[1], dims[0]) != size:
-                raise DatasetError(f"{where}: {k} frames are {dims[1]}x{dims[0]}, earlier ones {size[0]}x{size[1]}")
-        last = -1
-        for t in range(T):
-            while last + 1 < len(steps) and steps[last + 1] <= t:
-                last += 1
-            for k in cams:
-                if use_video:
-                    video_frames[k].append((enc[k], last))
-                else:
-                    cols[k].append(enc[k][last])
-            cols[RECORDED].append(steps[last] == t)
-            cols[STATE].append(ep["states"][t])
-            cols[ACTION].append(ep["actions"][t])
-            cols[SOURCE].append(ep["sources"][t])
-            cols[SUCCESS].append(bool(e.success and t == T - 1))
-            cols[DONE].append(t == T - 1)
-            cols["timestamp"].append(np.float32(t / fps))
-            cols["frame_index"].append(t)
-            cols["episode_index"].append(ei)
-            cols["index"].append(index + t)
-            cols["task_index"].append(tasks[e.instruction])
-        meta = {k: v for k, v in ep["metadata"].items() if k != "message_counts"}
-        row = {"episode_index": ei, "tasks": [e.instruction], "length": T,
-               "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": index, "dataset_to_index": index + T,
-               "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-               "ulap/task": e.task, "ulap/success": bool(e.success),
-               "ulap/metadata": json.dumps(meta, sort_keys=True),
-               "ulap/initial_state": np.asarray(ep["initial_state"], np.float64).tolist(),
-               "ulap/final_state": np.asarray(ep["states"][T], np.float32).tolist() if len(ep["states"]) > T else None,
-               "ulap/frame_steps": steps,
-               "ulap/chunks": json.dumps([{"decision": int(d), "step": int(s), "source": src, "chunk": c.tolist()}
-                                          for d, (s, src, c) in enumerate(zip(ep["chunk_steps"], ep["chunk_sources"],
-                                                                              ep["chunks"]))], sort_keys=True),
-               "ulap/row": json.dumps(e.row, sort_keys=True) if e.row is not None else None,
-               "ulap/initial_record": json.dumps(e.record, sort_keys=True) if e.record is not None else None}
-        if use_video:
-            for k in cams:
-                row[f"videos/{k}/chunk_index"] = 0
-                row[f"videos/{k}/file_index"] = 0
-                row[f"videos/{k}/from_timestamp"] = index / fps
-                row[f"videos/{k}/to_timestamp"] = (index + T) / fps
-        lo, hi = index, index + T
-        for k in (STATE, ACTION):
-            for stat, v in _stats(np.asarray(cols[k][lo:hi])).items():
-                row[f"stats/{k}/{stat}"] = v
-        row.update(e.extra)
-        ep_rows.append(row)
-        index += T
 
+def _checked_episode(ei: int, e: ExportEpisode, size):
+    """(camera frame steps, frame size [h, w]) of one episode: a frame at step 0, a state at every
+    step, every camera's frames of the size the earlier episodes had."""
+    ep, T = e.episode, len(e.episode["actions"])
+    where = f"episode {ei} ({ep['metadata'].get('init_id', '?')})"
+    steps = [int(s) for s in ep["frame_steps"]]
+    if not steps or steps[0] != 0:
+        raise DatasetError(f"{where}: no camera frame recorded at step 0")
+    st_steps = [int(s) for s in ep["state_steps"]]
+    if st_steps[:T] != list(range(T)):
+        raise DatasetError(f"{where}: /state must hold every step 0..{T - 1}, has {len(st_steps)} steps")
+    for k, v in CAMERAS.items():
+        dims = Image.open(io.BytesIO(ep[v + "_encoded"][0])).size
+        size = size or (dims[1], dims[0])
+        if (dims[1], dims[0]) != size:
+            raise DatasetError(f"{where}: {k} frames are {dims[1]}x{dims[0]}, earlier ones {size[0]}x{size[1]}")
+    return steps, size
+
+
+def _append_frames(cols: dict, video_frames: dict | None, ei: int, e: ExportEpisode, steps: list[int], index: int,
+                   task_index: int, fps: int) -> None:
+    """One row per step into `cols`: the last camera frame recorded at or before it (bytes, or a
+    reference into `video_frames` when exporting video), state, action, source and the flags."""
+    ep, T = e.episode, len(e.episode["actions"])
+    enc = {k: ep[v + "_encoded"] for k, v in CAMERAS.items()}
+    last = -1
+    for t in range(T):
+        while last + 1 < len(steps) and steps[last + 1] <= t:
+            last += 1
+        for k in CAMERAS:
+            if video_frames is not None:
+                video_frames[k].append((enc[k], last))
+            else:
+                cols[k].append(enc[k][last])
+        cols[RECORDED].append(steps[last] == t)
+        cols[STATE].append(ep["states"][t])
+        cols[ACTION].append(ep["actions"][t])
+        cols[SOURCE].append(ep["sources"][t])
+        cols[SUCCESS].append(bool(e.success and t == T - 1))
+        cols[DONE].append(t == T - 1)
+        cols["timestamp"].append(np.float32(t / fps))
+        cols["frame_index"].append(t)
+        cols["episode_index"].append(ei)
+        cols["index"].append(index + t)
+        cols["task_index"].append(task_index)
+
+
+def _episode_row(ei: int, e: ExportEpisode, steps: list[int], index: int, cols: dict, fps: int,
+                 use_video: bool) -> dict:
+    """The episode's meta/episodes row: LeRobot's indices and per-episode stats, and our ulap/ columns."""
+    ep, T = e.episode, len(e.episode["actions"])
+    meta = {k: v for k, v in ep["metadata"].items() if k != "message_counts"}
+    row = {"episode_index": ei, "tasks": [e.instruction], "length": T,
+           "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": index, "dataset_to_index": index + T,
+           "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+           "ulap/task": e.task, "ulap/success": bool(e.success),
+           "ulap/metadata": json.dumps(meta, sort_keys=True),
+           "ulap/initial_state": np.asarray(ep["initial_state"], np.float64).tolist(),
+           "ulap/final_state": np.asarray(ep["states"][T], np.float32).tolist() if len(ep["states"]) > T else None,
+           "ulap/frame_steps": steps,
+           "ulap/chunks": json.dumps([{"decision": int(d), "step": int(s), "source": src, "chunk": c.tolist()}
+                                      for d, (s, src, c) in enumerate(zip(ep["chunk_steps"], ep["chunk_sources"],
+                                                                          ep["chunks"]))], sort_keys=True),
+           "ulap/row": json.dumps(e.row, sort_keys=True) if e.row is not None else None,
+           "ulap/initial_record": json.dumps(e.record, sort_keys=True) if e.record is not None else None}
+    if use_video:
+        for k in CAMERAS:
+            row[f"videos/{k}/chunk_index"] = 0
+            row[f"videos/{k}/file_index"] = 0
+            row[f"videos/{k}/from_timestamp"] = index / fps
+            row[f"videos/{k}/to_timestamp"] = (index + T) / fps
+    lo, hi = index, index + T
+    for k in (STATE, ACTION):
+        for stat, v in _stats(np.asarray(cols[k][lo:hi])).items():
+            row[f"stats/{k}/{stat}"] = v
+    row.update(e.extra)
+    return row
+
+
+def _features(size, out: Path, fps: int, ffmpeg: str | None, video_frames: dict) -> tuple[dict, dict]:
+    """info.json's features, and per camera the video's info after encoding it (ffmpeg given)."""
     h, w = size
+    use_video = ffmpeg is not None
     features = {
         STATE: {"dtype": "float32", "shape": [STATE_DIM], "names": STATE_NAMES},
         ACTION: {"dtype": "float32", "shape": [ACTION_DIM], "names": ACTION_NAMES},
     }
     video_info = {}
     if use_video:
-        for k in cams:
+        for k in CAMERAS:
             frames = (np.asarray(Image.open(io.BytesIO(encs[i])).convert("RGB")) for encs, i in video_frames[k])
             codec = encode_video(frames, out / VIDEO_PATH.format(video_key=k, chunk_index=0, file_index=0), fps,
                                  size, ffmpeg)
             video_info[k] = {"video.height": h, "video.width": w, "video.codec": codec, "video.pix_fmt": "yuv420p",
                              "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False}
-    for k in cams:
+    for k in CAMERAS:
         features[k] = {"dtype": "video" if use_video else "image", "shape": [h, w, 3],
                        "names": ["height", "width", "channels"]}
         if use_video:
@@ -289,7 +343,11 @@ def write_dataset(episodes: list[ExportEpisode], out: Path, *, fps: int, media: 
     features[RECORDED] = {"dtype": "bool", "shape": [1], "names": None}
     for k, dt in DEFAULT_KEYS.items():
         features[k] = {"dtype": dt, "shape": [1], "names": None}
+    return features, video_info
 
+
+def _data_table(features: dict, cols: dict) -> pa.Table:
+    """The data parquet: one column per non-video feature, typed as `features` says."""
     arrays, names = [], []
     for k, ft in features.items():
         if ft["dtype"] == "video":
@@ -304,33 +362,22 @@ def write_dataset(episodes: list[ExportEpisode], out: Path, *, fps: int, media: 
                            pa.from_numpy_dtype(np.dtype(ft["dtype"])))
         arrays.append(arr)
         names.append(k)
-    data_path = out / DATA_PATH.format(chunk_index=0, file_index=0)
-    data_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_arrays(arrays, names=names), data_path)
+    return pa.Table.from_arrays(arrays, names=names)
 
-    ep_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    ep_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(ep_rows), ep_path)
-    _write_tasks(out / TASKS_PATH, tasks)
 
+def _dataset_stats(cols: dict, episodes: list[ExportEpisode]) -> dict:
+    """meta/stats.json: every numeric feature over all frames, the cameras over the recorded frames
+    (the repeats add nothing)."""
     stats = {}
     for k in (STATE, ACTION):
         stats[k] = _stats(np.asarray(cols[k]))
     for k in (SUCCESS, DONE, RECORDED, *DEFAULT_KEYS):
         stats[k] = _stats(np.asarray(cols[k], np.float64))
-    for k, cam in cams.items():   # over the recorded frames (the repeats add nothing)
+    for k, cam in CAMERAS.items():
         imgs = np.stack([np.asarray(Image.open(io.BytesIO(b)).convert("RGB"))
                          for e in episodes for b in e.episode[cam + "_encoded"]])
         stats[k] = _image_stats(imgs)
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
-            "total_frames": index, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB, "fps": int(fps),
-            "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if use_video else None, "features": features}
-    (out / INFO_PATH).write_text(json.dumps(info, indent=4) + "\n")
-    (out / STATS_PATH).write_text(json.dumps(stats, indent=4) + "\n")
-    return {"episodes": len(episodes), "frames": index, "tasks": len(tasks), "media": "video" if use_video else "images",
-            "codec": next(iter(video_info.values()))["video.codec"] if video_info else None}
+    return stats
 
 
 def _write_tasks(path: Path, tasks: dict[str, int]) -> None:

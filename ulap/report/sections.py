@@ -69,8 +69,20 @@ def sections(inp: ReportInputs, manifest: str, policy: str, *, label: str = "", 
 
 
 def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]:
+    """One chain's part of the report, section by section in the report's order."""
     key = {n: inp.key(n) for n in UPSTREAM}
     summary = SUMMARY.read(inp.file("evaluate", "summary.csv"))
+    out = [_data_section(inp, manifest, policy, key)] + _frontier_sections(inp, summary, key)
+    out += baselines_section(inp, summary, key)
+    out += _paired_sections(inp, key) + _latency_sections(inp, summary, key) + _longer_chunk_sections(inp, key)
+    out.append(_replay_section(inp, key))
+    out += _plan_sections(inp, key)
+    out.append(_costs_section(inp, key))
+    return out
+
+
+def _data_section(inp: ReportInputs, manifest: str, policy: str, key: dict) -> dict:
+    """The base policy's rollouts per task and the initial-state audit."""
     collect_rows = COLLECT_EPISODES.read(inp.file("collect", "episodes.csv"))
     teacher = []
     for task in sorted({r["task"] for r in collect_rows}):
@@ -80,7 +92,7 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
                         "policy_calls": sum(r["policy_calls"] for r in mine)})
     audit = AUDIT.read(inp.file("audit", "audit.csv"))
     train = TrainInfo.read(inp.file("train", "train.json").parent)
-    out = [{"title": "Data: teacher rollouts and initial-state audit",
+    return {"title": "Data: teacher rollouts and initial-state audit",
             "text": [f"Manifest {manifest}. Base policy: {policy}. "
                      f"ULAP: {train.members} member(s), {train.examples} training examples, "
                      f"selected epochs {train.selected_epochs}."],
@@ -89,14 +101,18 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
                               ("success_rate", "percent:1"), ("policy_calls", "int")], [key["collect"]]),
                        table("audit", "Train/eval initial-state disjointness (L-inf, paper App. B)", audit,
                              [("task", "text"), ("train", "int"), ("eval", "int"), ("min_linf", "sci:3")],
-                             [key["audit"]])]}]
+                             [key["audit"]])]}
+
+
+def _frontier_sections(inp: ReportInputs, summary: list[dict], key: dict) -> list[dict]:
+    """Success vs VLA calls removed over all tasks, per suite (where there are several) and per task."""
     grid = [r for r in summary if r["task"] == "ALL" and not r["family"].startswith("latency")]
-    out.append({"title": "Success vs VLA calls removed (all tasks)",
-                "text": "Call reduction = 1 - sum C_hybrid / sum C_VLA-only over all episodes, failures included "
-                        "(paper App. B). McNemar exact vs VLA-only, Holm across fractions.",
-                "tables": [table("frontier", "Frontier per condition", grid, FRONTIER, [key["evaluate"]])],
-                "figures": fig(inp, "frontier", "Success rate vs VLA-call reduction; star and dashed line: VLA-only; "
-                               "green: >= 95 % retention, amber: 90-95 %.", [key["figures"], key["evaluate"]])})
+    out = [{"title": "Success vs VLA calls removed (all tasks)",
+            "text": "Call reduction = 1 - sum C_hybrid / sum C_VLA-only over all episodes, failures included "
+                    "(paper App. B). McNemar exact vs VLA-only, Holm across fractions.",
+            "tables": [table("frontier", "Frontier per condition", grid, FRONTIER, [key["evaluate"]])],
+            "figures": fig(inp, "frontier", "Success rate vs VLA-call reduction; star and dashed line: VLA-only; "
+                           "green: >= 95 % retention, amber: 90-95 %.", [key["figures"], key["evaluate"]])}]
     if inp.has("evaluate", "summary_suites.csv"):
         suites = [r for r in SUMMARY.read(inp.file("evaluate", "summary_suites.csv"))
                   if not r["family"].startswith("latency")]
@@ -109,7 +125,12 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
     per_task = [r for r in summary if r["task"] != "ALL" and not r["family"].startswith("latency")]
     out.append({"title": "Per task", "tables": [table("frontier_tasks", "Frontier per task", per_task, FRONTIER, [key["evaluate"]])],
                 "figures": fig(inp, "frontier_tasks", "Per-task panels", [key["figures"]])})
-    out += baselines_section(inp, summary, key)
+    return out
+
+
+def _paired_sections(inp: ReportInputs, key: dict) -> list[dict]:
+    """Paired comparisons on the same initial states: single vs ensemble, fixed vs risk-aware."""
+    out = []
     compare = COMPARE.read(inp.file("evaluate", "compare.csv"))
     paired = [("rho", "text"), ("episodes", "int"), ("successes_a", "int"), ("successes_b", "int"),
               ("a_wins", "int"), ("b_wins", "int"), ("mcnemar_p", "sci:2"), ("holm_p", "sci:2")]
@@ -124,6 +145,12 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
         out.append({"title": "Fixed vs risk-aware scheduling on the same predictor (paper App. D)", "tables": [table(
             "fixed_vs_risk", "Paired fixed (a) vs risk-aware (b) scheduling (McNemar, Holm across fractions)", risk,
             [("family_a", "text"), ("family_b", "text")] + paired, [key["evaluate"]])]})
+    return out
+
+
+def _latency_sections(inp: ReportInputs, summary: list[dict], key: dict) -> list[dict]:
+    """Latency-aware execution (paper §4.5), where the chain ran it."""
+    out = []
     lat = [r for r in summary if r["family"].startswith("latency") and r["task"] == "ALL"]
     if lat:
         vs = _latency_vs_paper(lat)
@@ -135,6 +162,12 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
                                table("latency_paper", "Ours beside the paper's Table ulap-safety (pi0.5, LIBERO-Safety)",
                                      vs["rows"], vs["spec"], [key["evaluate"]])],
                     "figures": fig(inp, "latency", "VLA-only vs VLA-ULAP under delay", [key["figures"]])})
+    return out
+
+
+def _longer_chunk_sections(inp: ReportInputs, key: dict) -> list[dict]:
+    """VLA-only with longer open-loop chunks (paper App. E), where the chain ran them."""
+    out = []
     longer = LONGER_CHUNK.read(inp.file("evaluate", "longer_chunk.csv"))
     if longer:
         out.append({"title": "Longer action chunks vs local prediction (paper App. E)",
@@ -143,15 +176,25 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
                                       ("successes", "int"), ("success_rate", "percent:1"), ("vla_calls", "int"),
                                       ("call_reduction", "percent:1")], [key["evaluate"]])],
                     "figures": fig(inp, "longer_chunk", "Longer chunks vs VLA-ULAP", [key["figures"]])})
+    return out
+
+
+def _replay_section(inp: ReportInputs, key: dict) -> dict:
+    """Offline adaptive routing vs fixed scheduling (paper App. D)."""
     replay = REPLAY.read(inp.file("replay", "replay.csv"))
-    out.append({"title": "Offline adaptive routing vs fixed scheduling (paper App. D)",
-                "text": "Action-RMSE reduction relative to fixed scheduling (%) on held-out test episodes, matched "
-                        "VLA-call prefix; credit scheduler driven by each signal; oracle = exact MILP bound at the "
-                        "same budget and gap limit (beyond the paper).",
-                "tables": [table("replay", "Offline action-RMSE reduction relative to fixed scheduling (%)", replay,
-                                 [("signal", "text"), ("fraction", "text"), ("rmse_reduction_pct", "fixed:1")],
-                                 [key["replay"]])],
-                "figures": fig(inp, "replay", "Signals vs oracle", [key["figures"], key["replay"]])})
+    return {"title": "Offline adaptive routing vs fixed scheduling (paper App. D)",
+            "text": "Action-RMSE reduction relative to fixed scheduling (%) on held-out test episodes, matched "
+                    "VLA-call prefix; credit scheduler driven by each signal; oracle = exact MILP bound at the "
+                    "same budget and gap limit (beyond the paper).",
+            "tables": [table("replay", "Offline action-RMSE reduction relative to fixed scheduling (%)", replay,
+                             [("signal", "text"), ("fraction", "text"), ("rmse_reduction_pct", "fixed:1")],
+                             [key["replay"]])],
+            "figures": fig(inp, "replay", "Signals vs oracle", [key["figures"], key["replay"]])}
+
+
+def _plan_sections(inp: ReportInputs, key: dict) -> list[dict]:
+    """The fleet planner's example (beyond the paper), where the chain has a fleet."""
+    out = []
     plan_rows = PLAN.read(inp.file("plan", "plan.csv"))
     if plan_rows:        # a chain without an example fleet ([plan] robots empty) gets no section
         out.append({"title": "Fleet planner (beyond the paper)",
@@ -160,26 +203,30 @@ def _chain_sections(inp: ReportInputs, manifest: str, policy: str) -> list[dict]
                                      [("task", "text"), ("robots", "int"), ("condition", "text"),
                                       ("weight", "fixed:3"), ("task_success", "percent:1"),
                                       ("task_calls_per_s", "fixed:2")], [key["plan"]])]})
-    costs = COSTS.read(inp.file("costs", "costs.csv"))
-    out.append({"title": "Cost per successful episode",
-                "text": "T = N_V t_V + N_L t_L and E = N_V e_V + N_L e_L per successful episode (paper App. B), "
-                        "priced with the paper's device profiles; each row's local path is priced with the device "
-                        "of its member count (single vs ensemble, App. 'Real robot x GR00T N1.7', the measured Jetson Orin Nano costs table), rows a profile "
-                        "has no figure for are left out, and N_L includes the risk-aware scheduler's ULAP passes at "
-                        "VLA decisions (risk evals, App. D). This machine's own latencies and the costs they give "
-                        "are wall-clock measurements: they live in the costs artifact's volatile files "
-                        "measured.json and costs_measured.csv, outside this report, so the report is the same on "
-                        "every fresh run.",
-                "tables": [table("costs", "Costs", costs, [("condition", "text"), ("profile", "text"),
-                                                  ("local_device", "text"), ("successes", "int"),
-                                                  ("vla_calls_per_success", "fixed:2"),
-                                                  ("local_calls_per_success", "fixed:2"),
-                                                  ("risk_evals_per_success", "fixed:2"),
-                                                  ("time_per_success_s", "fixed:3"), ("energy_per_success_j", "fixed:2"),
-                                                  ("time_reduction", "percent:1"), ("energy_reduction", "percent:1")],
-                                 [key["costs"]])],
-                "figures": fig(inp, "costs", "Time (and energy) per successful episode", [key["figures"]])})
     return out
+
+
+def _costs_section(inp: ReportInputs, key: dict) -> dict:
+    """Time and energy per successful episode (paper App. B cost model)."""
+    costs = COSTS.read(inp.file("costs", "costs.csv"))
+    return {"title": "Cost per successful episode",
+            "text": "T = N_V t_V + N_L t_L and E = N_V e_V + N_L e_L per successful episode (paper App. B), "
+                    "priced with the paper's device profiles; each row's local path is priced with the device "
+                    "of its member count (single vs ensemble, App. 'Real robot x GR00T N1.7', the measured Jetson Orin Nano costs table), rows a profile "
+                    "has no figure for are left out, and N_L includes the risk-aware scheduler's ULAP passes at "
+                    "VLA decisions (risk evals, App. D). This machine's own latencies and the costs they give "
+                    "are wall-clock measurements: they live in the costs artifact's volatile files "
+                    "measured.json and costs_measured.csv, outside this report, so the report is the same on "
+                    "every fresh run.",
+            "tables": [table("costs", "Costs", costs, [("condition", "text"), ("profile", "text"),
+                                              ("local_device", "text"), ("successes", "int"),
+                                              ("vla_calls_per_success", "fixed:2"),
+                                              ("local_calls_per_success", "fixed:2"),
+                                              ("risk_evals_per_success", "fixed:2"),
+                                              ("time_per_success_s", "fixed:3"), ("energy_per_success_j", "fixed:2"),
+                                              ("time_reduction", "percent:1"), ("energy_reduction", "percent:1")],
+                             [key["costs"]])],
+            "figures": fig(inp, "costs", "Time (and energy) per successful episode", [key["figures"]])}
 
 
 def claims_section(inp: ReportInputs) -> dict:

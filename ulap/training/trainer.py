@@ -114,6 +114,28 @@ def evaluate(model: ULAP, examples: Examples, rows: np.ndarray, data: dict, beta
     return loss_sum / max(n_valid, 1.0), macro, per_task
 
 
+def _train_epoch(model: ULAP, opt, examples: Examples, train_rows: np.ndarray, train: dict, perm: np.ndarray,
+                 lrs: list[float], tc: TrainConfig, device: str, use_bf16: bool) -> tuple[float, int]:
+    """One pass over the training rows in the order `perm`, batch b at learning rate lrs[b] (App. B:
+    AdamW, smooth-L1 on standardized actions, bf16 autocast only on CUDA); (summed loss, samples seen)."""
+    loss_sum, seen = 0.0, 0
+    for b, lr in enumerate(lrs):
+        sl = perm[b * tc.batch_size:(b + 1) * tc.batch_size]
+        for group in opt.param_groups:
+            group["lr"] = lr
+        feats = torch.from_numpy(examples.features[train_rows[sl]]).to(device).float()
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+            pred, _ = model(feats, train["proprio"][sl].to(device), train["history"][sl].to(device),
+                            train["task"][sl].to(device))
+        loss = masked_smooth_l1(pred.float(), train["target"][sl].to(device), train["mask"][sl].to(device), tc.beta)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        loss_sum += loss.item() * len(sl)
+        seen += len(sl)
+    return loss_sum, seen
+
+
 def train_member(examples: Examples, partition: Partition, model_config: ULAPConfig,
                  train_config: TrainConfig, progress: Callable[[dict], None] | None = None) -> TrainedMember:
     """Train one predictor on `partition.train`, select the epoch with the lowest validation macro-task
@@ -146,24 +168,10 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
             for epoch in range(1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 model.train()
-                loss_sum, seen = 0.0, 0
                 perm = order_rng.permutation(len(train_rows))
-                for b in range(steps_per_epoch):
-                    sl = perm[b * tc.batch_size:(b + 1) * tc.batch_size]
-                    for group in opt.param_groups:
-                        group["lr"] = lr_at(step, total_steps, warmup_steps, tc.lr)
-                    feats = torch.from_numpy(examples.features[train_rows[sl]]).to(device).float()
-                    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-                        pred, _ = model(feats, train["proprio"][sl].to(device), train["history"][sl].to(device),
-                                        train["task"][sl].to(device))
-                    loss = masked_smooth_l1(pred.float(), train["target"][sl].to(device),
-                                            train["mask"][sl].to(device), tc.beta)
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    opt.step()
-                    loss_sum += loss.item() * len(sl)
-                    seen += len(sl)
-                    step += 1
+                lrs = [lr_at(step + b, total_steps, warmup_steps, tc.lr) for b in range(steps_per_epoch)]
+                loss_sum, seen = _train_epoch(model, opt, examples, train_rows, train, perm, lrs, tc, device, use_bf16)
+                step += steps_per_epoch
                 train_loss = loss_sum / max(seen, 1)
                 train_seconds = time.perf_counter() - t0
                 if len(val_rows):
