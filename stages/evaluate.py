@@ -169,8 +169,8 @@ def run(ctx):
     ctx.require("evaluation consistency", not fails, "; ".join(fails[:3]))
     # VLA-only is rho-independent: rerunning a sample in this process must reproduce it exactly
     ref = next(f for f in REFERENCE_FAMILIES if any(r["family"] == f for r in rows))   # latency-only: latency_vla_only
-    sample = [it for it in items if it["condition"]["family"] == ref][:2]
-    again = [evaluate_episode(dict(it, save_episode=False))["row"] for it in sample]
+    sample = [it for it in items if it.condition.family == ref][:2]
+    again = [evaluate_episode(it.but(save_episode=False))["row"] for it in sample]
     drift = compare_reruns([r for r in rows if r["family"] == ref][:len(again)], again)
     ctx.require("VLA-only identical across reruns", not drift, "; ".join(drift[:3]))
     ctx.count("episodes", len(rows))

@@ -40,7 +40,7 @@ def teacher_suites(bench: dict) -> dict[str, list[str]]:
     return out
 
 
-def by_task(item: dict) -> str:
-    """Context.map's group for per-episode items: one task's items run one after another, so a worker
-    holds one simulator at a time (ulap/jobs/cache.py LIMITS)."""
-    return item["task"] if "task" in item else item["init"]["task"]
+def by_task(item) -> str:
+    """Context.map's group for per-episode items (dicts with a task, or evaluate's EvalItem): one task's
+    items run one after another, so a worker holds one simulator at a time (ulap/jobs/cache.py LIMITS)."""
+    return item["task"] if isinstance(item, dict) else item.task

@@ -10,7 +10,7 @@ action layout reaches the local path (bounds, gripper dims) and the controllers 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.baselines.conditions import baseline_conditions, load_memory, needs_calibration
@@ -32,7 +32,7 @@ from ulap.predictor.device import torch_threads
 from ulap.predictor.local_path import LocalPredictor
 from ulap.training.artifact import TrainInfo, load_local_predictor, load_risk
 
-__all__ = ["Condition", "EvalResources", "EvalSpec", "evaluate_episode", "evaluation_items", "grid_conditions",
+__all__ = ["Condition", "EvalItem", "EvalResources", "EvalSpec", "evaluate_episode", "evaluation_items", "grid_conditions",
            "latency_conditions", "local_predictor", "planned_conditions", "resources_needed", "risk_model"]
 
 
@@ -54,54 +54,107 @@ def risk_model(train_dir: str) -> EmbeddingRisk:
     return cached("risk_model", train_dir, lambda: load_risk(train_dir))
 
 
-def _resources(item: dict):
+@dataclass(frozen=True)
+class EvalItem:
+    """One (condition, initial state) episode of an evaluation, as a worker receives it: plain values
+    only (no callbacks), the baselines' resources resolved by the stage before fan-out (paper App. B)."""
+    condition: Condition
+    init: dict                          # the audit's initial-state record (task, id, seed, state, ...)
+    task_index: int
+    save_episode: bool                  # record the episode as MCAP
+    camera_size: int
+    chunk_length: int                   # H of the VLA's chunks
+    stride: int                         # recorded frames' stride (save_episode)
+    train_dir: str                      # the train artifact: ULAP members, risk bank
+    backend: str                        # local path: torch | onnx | onnx-int8
+    threads: int
+    policy: str = "teacher"             # the VLA (ulap/jobs/policies.py build_policy)
+    history_length: int | None = None   # ULAP's executed-action history (train.horizon); None: chunk_length
+    benchmark: str | None = None        # None: the record's
+    disturbances: dict | None = None
+    act_dir: str | None = None
+    rt_cache_dir: str | None = None
+    encoder: dict | None = None         # the frame encoder of ACT / RT-Cache
+    sp_vla_calibration: dict | None = None
+
+    @property
+    def task(self) -> str:
+        return self.init["task"]
+
+    @classmethod
+    def coerce(cls, item) -> "EvalItem":
+        """An EvalItem as is, or one from its dict form (condition as a dict); unknown or missing fields
+        are a one-line ValueError."""
+        if isinstance(item, cls):
+            return item
+        if not isinstance(item, dict):
+            raise ValueError(f"evaluate item: expected an EvalItem or a dict, got {type(item).__name__}")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(item) - names)
+        if unknown:
+            raise ValueError(f"evaluate item: unknown field(s) {unknown}; expected {sorted(names)}")
+        data = dict(item)
+        cond = data.get("condition")
+        if isinstance(cond, dict):
+            data["condition"] = Condition(**cond)
+        try:
+            return cls(**data)
+        except TypeError as exc:
+            raise ValueError(f"evaluate item: {exc}") from None
+
+    def but(self, **changes) -> "EvalItem":
+        return replace(self, **changes)
+
+
+def _resources(item: EvalItem):
     """Named per-process resources for controller factories (RT-Cache's memory and frame encoder, the
     SP-VLA variants' frozen calibration)."""
     def resource(name: str):
         if name == "sp_vla_calibration":
-            return item.get("sp_vla_calibration")
-        if name == "act_policy" and item.get("act_dir"):   # the act stage's checkpoint (paper App. B)
-            return cached("act_policy", (item["act_dir"], item["threads"]),
-                          lambda: ACTPolicy(load_act(item["act_dir"]), item["threads"]))
-        if name == "rt_cache_memory" and item.get("rt_cache_dir"):
-            return cached("rt_cache_memory", item["rt_cache_dir"], lambda: load_memory(item["rt_cache_dir"]))
-        if name == "frame_encoder" and item.get("encoder"):
-            enc = item["encoder"]
+            return item.sp_vla_calibration
+        if name == "act_policy" and item.act_dir:   # the act stage's checkpoint (paper App. B)
+            return cached("act_policy", (item.act_dir, item.threads),
+                          lambda: ACTPolicy(load_act(item.act_dir), item.threads))
+        if name == "rt_cache_memory" and item.rt_cache_dir:
+            return cached("rt_cache_memory", item.rt_cache_dir, lambda: load_memory(item.rt_cache_dir))
+        if name == "frame_encoder" and item.encoder:
+            enc = item.encoder
             return encoder_for(enc["name"], enc["grid"], enc["backend"], enc.get("theia_path", ""))
         return None
     return resource
 
 
-def evaluate_episode(item: dict) -> dict:
+def evaluate_episode(item: EvalItem | dict) -> dict:
     """One episode at evaluate.threads torch threads, the process's thread count restored after."""
-    with torch_threads(int(item["threads"])):
+    item = EvalItem.coerce(item)
+    with torch_threads(int(item.threads)):
         return _evaluate_episode(item)
 
 
-def _evaluate_episode(item: dict) -> dict:
+def _evaluate_episode(item: EvalItem) -> dict:
     """One (condition, initial state) episode; returns the per-episode row (and MCAP bytes if recorded)."""
-    cond, rec = Condition(**item["condition"]), item["init"]
-    bench = item.get("benchmark", record_benchmark(rec))
+    cond, rec = item.condition, item.init
+    bench = item.benchmark or record_benchmark(rec)
     if bench != record_benchmark(rec):
         raise ValueError(f"initial state {rec['id']}: a {record_benchmark(rec)} record in a {bench} evaluate item")
-    env = env_for(bench, rec["task"], item["camera_size"], item.get("disturbances"))
+    env = env_for(bench, rec["task"], item.camera_size, item.disturbances)
     max_steps = task_info(env)[2]
-    local = (local_predictor(item["train_dir"], cond.members, item["backend"], item["threads"], env.action)
+    local = (local_predictor(item.train_dir, cond.members, item.backend, item.threads, env.action)
              if cond.members else None)
-    risk = risk_model(item["train_dir"]) if cond.kind == "credit" else None
-    vla = build_policy(item["policy"], max(cond.exec_horizon, item["chunk_length"]), env)
+    risk = risk_model(item.train_dir) if cond.kind == "credit" else None
+    vla = build_policy(item.policy, max(cond.exec_horizon, item.chunk_length), env)
     factory = controller_factory(cond.family)
     retries = 0
     while True:
         reset_to_record(env, rec)   # the backend's state vector must reproduce the record bit for bit
-        ctrl = factory.build(EpisodeSetup(cond, vla, rec["task"], int(rec["seed"]), item["task_index"], local, risk,
+        ctrl = factory.build(EpisodeSetup(cond, vla, rec["task"], int(rec["seed"]), item.task_index, local, risk,
                                           _resources(item), env.action))
         try:
             res = run_episode(env, ctrl, max_steps=max_steps,
                               exec_horizon=None if factory.whole_chunk else cond.exec_horizon,
                               vla_delay_steps=cond.delay_steps,
-                              history_length=item.get("history_length", item["chunk_length"]),
-                              record_stride=item["stride"] if item["save_episode"] else None)
+                              history_length=item.history_length or item.chunk_length,
+                              record_stride=item.stride if item.save_episode else None)
             break
         except InfrastructureError:
             if retries >= INFRA_RETRIES:
@@ -120,7 +173,7 @@ def _evaluate_episode(item: dict) -> dict:
               "risk_evals": len(getattr(ctrl, "risk_ms", [])), "risk_ms_total": sum(getattr(ctrl, "risk_ms", [])),
               **{f"{k[:-2]}_ms": 1000 * v for k, v in res.timing.items()}}
     out = {"row": row, "timing": timing}
-    if item["save_episode"]:
+    if item.save_episode:
         ep = res.to_dict()
         ep["metadata"] = {"task": rec["task"], "split": rec["split"], "init_id": rec["id"], "seed": int(rec["seed"]),
                           "policy": vla.metadata.name, "condition": cond.name, "chunk_length": cond.exec_horizon,
@@ -172,7 +225,7 @@ def resources_needed(plan) -> set[str]:
 
 
 def evaluation_items(spec: EvalSpec, info: TrainInfo, records: list[dict], resources: EvalResources = EvalResources()):
-    """One item per (condition, eval initial state), the first `recordings_per_condition` of each
+    """One EvalItem per (condition, eval initial state), the first `recordings_per_condition` of each
     condition recorded; returns (items, tasks per condition, initial states per condition). A condition
     whose resource is missing from `resources` is a one-line ValueError."""
     ev, H = spec.evaluate, spec.bench["chunk_length"]
@@ -187,11 +240,8 @@ def evaluation_items(spec: EvalSpec, info: TrainInfo, records: list[dict], resou
     # the local path's history: its trained horizon (train.horizon; paper App. LIBERO-Safety: 5 of a 10-action VLA chunk)
     common = {"camera_size": spec.bench["camera_size"], "chunk_length": H, "history_length": info.horizon,
               "stride": spec.bench["stride"], "policy": spec.policy, "train_dir": spec.train_dir,
-              "backend": ev["backend"], "threads": ev["threads"]}
-    if spec.benchmark is not None:
-        common["benchmark"] = spec.benchmark
-    if spec.disturbances:
-        common["disturbances"] = dict(spec.disturbances)
+              "backend": ev["backend"], "threads": ev["threads"], "benchmark": spec.benchmark,
+              "disturbances": dict(spec.disturbances) if spec.disturbances else None}
     if "act_dir" in need:
         common["act_dir"] = resources.act_dir
     if "rt_cache_dir" in need:
@@ -208,7 +258,7 @@ def evaluation_items(spec: EvalSpec, info: TrainInfo, records: list[dict], resou
         n = 0
         for task in tasks:
             for rec in by_task[task][:count]:
-                items.append(dict(common, condition=cond.to_dict(), init=rec, task_index=info.task_index(task),
-                                  save_episode=n < ev["recordings_per_condition"]))
+                items.append(EvalItem(condition=cond, init=rec, task_index=info.task_index(task),
+                                      save_episode=n < ev["recordings_per_condition"], **common))
                 n += 1
     return items, tasks_of, inits_of

@@ -289,10 +289,10 @@ def test_evaluation_items_carry_the_sp_vla_calibration_only_when_needed():
     official = spec(["sp_vla_official"])
     assert resources_needed(planned_conditions(official, info)) == set()
     items, _, _ = evaluation_items(official, info, records)
-    assert items and all("sp_vla_calibration" not in it for it in items)
+    assert items and all(it.sp_vla_calibration is None for it in items)
     variants = spec(["sp_vla_official", "sp_vla_x8", "sp_vla_x32"])
     assert resources_needed(planned_conditions(variants, info)) == {"sp_vla_calibration"}
     items, _, _ = evaluation_items(variants, info, records, band)
-    assert all(it["sp_vla_calibration"] == {"v_min": 0.1, "v_max": 0.7} for it in items)
+    assert all(it.sp_vla_calibration == {"v_min": 0.1, "v_max": 0.7} for it in items)
     with pytest.raises(ValueError, match="needs sp_vla_calibration, which the stage did not resolve"):
         evaluation_items(spec(["sp_vla_x8"]), info, records)

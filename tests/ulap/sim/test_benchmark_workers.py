@@ -162,10 +162,31 @@ def test_evaluation_items_carry_the_benchmark_only_when_given():
     info = TrainInfo(tasks=["reach-v3"], members=1, encoder="efficientnet-lite0", grid=7, horizon=16)
     spec = EvalSpec(bench=bench, evaluate=ev, encode=enc, policy="teacher", eval_count=1, train_dir="t")
     plain, _, _ = evaluation_items(spec, info, records)
-    assert plain and all("benchmark" not in it and "disturbances" not in it for it in plain)
+    assert plain and all(it.benchmark is None and it.disturbances is None for it in plain)
     named, _, _ = evaluation_items(EvalSpec(**{**spec.__dict__, "benchmark": "metaworld",
                                                "disturbances": {"pushes": 1}}), info, records)
-    assert all(it["benchmark"] == "metaworld" and it["disturbances"] == {"pushes": 1} for it in named)
+    assert all(it.benchmark == "metaworld" and it.disturbances == {"pushes": 1} for it in named)
+
+
+def test_evaluate_items_are_typed_and_their_dict_form_is_checked():
+    """Evaluation items are frozen EvalItems; the dict form (tests, scripts) is converted with a one-line
+    error for an unknown or missing field."""
+    import dataclasses
+
+    from ulap.jobs.evaluate import Condition, EvalItem, evaluate_episode
+
+    cond = Condition("vla_only", "vla_only", "vla_only", 16)
+    wire = {"condition": cond.to_dict(), "init": {"task": "reach-v3"}, "task_index": 0, "save_episode": False,
+            "camera_size": 64, "chunk_length": 16, "stride": 4, "train_dir": "", "backend": "torch", "threads": 1}
+    item = EvalItem.coerce(wire)
+    assert item.condition == cond and item.task == "reach-v3" and EvalItem.coerce(item) is item
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        item.threads = 2
+    assert item.but(save_episode=True).save_episode and not item.save_episode
+    with pytest.raises(ValueError, match=r"^evaluate item: unknown field\(s\) \['thread'\]"):
+        evaluate_episode(dict(wire, thread=1))
+    with pytest.raises(ValueError, match=r"^evaluate item: .*missing 1 required .*'stride'"):
+        EvalItem.coerce({k: v for k, v in wire.items() if k != "stride"})
 
 
 # ---- initial-state records ------------------------------------------------------------------------
