@@ -167,10 +167,11 @@ def run(ctx):
                              longer_chunk_rows=longer or None, risks=risks or None,
                              expected_conditions=list(tasks_of))
     ctx.require("evaluation consistency", not fails, "; ".join(fails[:3]))
-    # VLA-only is rho-independent: rerunning a sample in this process must reproduce it exactly
+    # VLA-only is rho-independent: rerunning a sample, after the workers ran the whole grid, must reproduce
+    # it exactly (in the workers: this process never builds a simulator or a policy)
     ref = next(f for f in REFERENCE_FAMILIES if any(r["family"] == f for r in rows))   # latency-only: latency_vla_only
-    sample = [it for it in items if it.condition.family == ref][:2]
-    again = [evaluate_episode(it.but(save_episode=False))["row"] for it in sample]
+    sample = [it.but(save_episode=False) for it in items if it.condition.family == ref][:2]
+    again = [r["row"] for r in ctx.map(evaluate_episode, sample, desc="reruns")]
     drift = compare_reruns([r for r in rows if r["family"] == ref][:len(again)], again)
     ctx.require("VLA-only identical across reruns", not drift, "; ".join(drift[:3]))
     ctx.count("episodes", len(rows))
