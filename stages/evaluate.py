@@ -3,6 +3,7 @@ runs, the longer-chunk baseline, the ACT / SP-VLA / RT-Cache baselines (paper §
 the consistency checks of the per-episode rows."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 from ulap.analysis.summary import (
@@ -170,7 +171,7 @@ def run(ctx):
     # VLA-only is rho-independent: rerunning a sample, after the workers ran the whole grid, must reproduce
     # it exactly (in the workers: this process never builds a simulator or a policy)
     ref = next(f for f in REFERENCE_FAMILIES if any(r["family"] == f for r in rows))   # latency-only: latency_vla_only
-    sample = [it.but(save_episode=False) for it in items if it.condition.family == ref][:2]
+    sample = [dataclasses.replace(it, save_episode=False) for it in items if it.condition.family == ref][:2]
     again = [r["row"] for r in ctx.map(evaluate_episode, sample, desc="reruns")]
     drift = compare_reruns([r for r in rows if r["family"] == ref][:len(again)], again)
     ctx.require("VLA-only identical across reruns", not drift, "; ".join(drift[:3]))

@@ -10,7 +10,7 @@ action layout reaches the local path (bounds, gripper dims) and the controllers 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.baselines.conditions import baseline_conditions, load_memory, needs_calibration
@@ -101,9 +101,6 @@ class EvalItem:
             return cls(**data)
         except TypeError as exc:
             raise ValueError(f"evaluate item: {exc}") from None
-
-    def but(self, **changes) -> "EvalItem":
-        return replace(self, **changes)
 
 
 def _resources(item: EvalItem):

@@ -182,7 +182,7 @@ def test_evaluate_items_are_typed_and_their_dict_form_is_checked():
     assert item.condition == cond and item.task == "reach-v3" and EvalItem.coerce(item) is item
     with pytest.raises(dataclasses.FrozenInstanceError):
         item.threads = 2
-    assert item.but(save_episode=True).save_episode and not item.save_episode
+    assert dataclasses.replace(item, save_episode=True).save_episode and not item.save_episode
     with pytest.raises(ValueError, match=r"^evaluate item: unknown field\(s\) \['thread'\]"):
         evaluate_episode(dict(wire, thread=1))
     with pytest.raises(ValueError, match=r"^evaluate item: .*missing 1 required .*'stride'"):
