@@ -36,8 +36,8 @@ latency: $(STAMP)
 act: $(STAMP)
 	$(ULAP) run --manifest act $(ARGS)
 
-# VLA-ULAP on learned visuomotor base policies: default's robosuite and SO-101 learned chains plus MetaWorld
-# MT10's (manifests/learned.toml; README "Learned base policies").
+# VLA-ULAP on learned visuomotor base policies: default's robosuite and MetaWorld MT10 learned chains plus
+# SO-101's, which is out of make all's hour (manifests/learned.toml; README "Learned base policies").
 learned: $(STAMP)
 	$(ULAP) run --manifest learned $(ARGS)
 
