@@ -12,8 +12,10 @@ freed memory back to the system and starts a new peak-memory window, so a worker
 resources at a time and reports its peak resident memory per stage (`peaks_mb()`). What a process
 cannot give back (imported libraries, allocator fragmentation) stays with it, so at a new scope, and
 before a map of one item, local workers resident above `recycle_mb` are let go (the next map starts
-fresh ones). With more than one worker every item runs in a worker, a lone one too, so the calling
-process, which lives for the whole run, does not grow with the items' work. Ray (a local one or an existing
+fresh ones). A `fresh` map is a scope of its own within the stage's, run by fresh workers (its items
+need nothing that ran before them, and their peak should not sit on another's leftovers). With more than one worker every item runs in a worker, a lone one too, so
+the calling process, which lives for the whole run, does not grow with the items' work; `imap` hands
+results out one at a time in item order, so a caller that writes and drops each holds a few, not all. Ray (a local one or an existing
 cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
 """
 from __future__ import annotations
@@ -28,6 +30,7 @@ from pipeline.progress import Progress
 EXECUTORS = ("local", "ray")
 RAY_RETRIES = 3       # an item lost with its Ray worker or node is re-run this often
 RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
+STREAM_WINDOW = 4     # imap: items in flight per worker ahead of the next result handed out
 
 
 def default_workers() -> int:
@@ -108,14 +111,16 @@ class Executor:
         self._ray = None
         self._pool = None
         self.release = release     # the application's "module:function" that drops a scope's resources
-        self._scope = None
+        self._scope = self._scope_base = None
+        self._maps = 0             # fresh maps within the scope (each a scope of its own)
         self._peaks: dict[int, float] = {}
         self.recycle_mb = recycle_mb
         self.recycled = 0          # worker pools replaced at a stage boundary (tests, logs)
 
     def begin(self, scope) -> None:
         """Start a scope (one stage instance): later map items run in it; peaks are counted afresh."""
-        self._scope = scope
+        self._scope = self._scope_base = scope
+        self._maps = 0
         self._peaks = {}
         self._shed_idle_workers()          # the next map starts fresh workers
         enter_scope(scope, self.release)   # in-process items and the stage body share this process
@@ -143,30 +148,49 @@ class Executor:
         self._peaks[pid] = max(self._peaks.get(pid, 0.0), peak)
         return out
 
-    def map(self, fn, items: list, desc: str = "items") -> list:
+    def map(self, fn, items: list, desc: str = "items", fresh: bool = False) -> list:
+        """`fn` over `items`, results in item order. `fresh`: these items need none of what ran before them
+        (a stage's demonstrations, then their features; training after encoding) and run in fresh workers
+        (in process, with --workers 1, after the process released its resources)."""
+        return list(self.imap(fn, items, desc, fresh=fresh))
+
+    def imap(self, fn, items: list, desc: str = "items", fresh: bool = False):
+        """`map`'s results one at a time, in item order, as they arrive: a caller that writes each result
+        and drops it holds a few at a time, never all of them (on Ray: all of them, then one at a time)."""
         items = list(items)
         progress = Progress(desc, len(items))
         if not items:
-            return []
-        call = Scoped(fn, self._scope, self.release)
+            return iter(())
+        call = Scoped(fn, self._fresh_scope() if fresh else self._scope, self.release)
         if self.kind == "ray":
             if self._ray is None:
                 from pipeline.ray_cluster import RayCluster
 
                 self._ray = RayCluster(self.ray_address, self.workers, self.deployment, self.ray_retries)
-            return self._ray.map(call, items, desc, progress, self._record)
+            return iter(self._ray.map(call, items, desc, progress, self._record))
         if self.workers == 1:
-            out = []
-            for item in items:
-                out.append(self._record(call(item)))
-                progress.update()
-            return out
-        if len(items) == 1:
+            return self._imap_here(call, items, progress)
+        if len(items) == 1 and not fresh:
             # a lone item (a behaviour cloning, a latency measurement) runs in a worker, not here: what
             # it leaves behind (allocator pages, libraries) goes when that worker is recycled, while the
             # calling process lives for the whole run
             self._shed_idle_workers()
-        return self._map_processes(call, items, progress)
+        return self._imap_processes(call, items, progress)
+
+    def _fresh_scope(self):
+        """A new scope within the current one, run by fresh worker processes: nothing an earlier map or
+        stage left in a worker (its resources, libraries, allocator pages) sits beside these items."""
+        self._maps += 1
+        self._scope = f"{self._scope_base}#{self._maps}"
+        if self._pool is not None:
+            self._close_pool()
+            self.recycled += 1
+        return self._scope
+
+    def _imap_here(self, call, items, progress):
+        for item in items:
+            yield self._record(call(item))
+            progress.update()
 
     def _shed_idle_workers(self) -> None:
         """Before a lone item, close a warm pool whose workers hold more than `recycle_mb`: one of them
@@ -188,25 +212,35 @@ class Executor:
                                              initializer=die_with_parent, initargs=(os.getpid(),))
         return self._pool
 
-    def _map_processes(self, fn, items, progress) -> list:
+    def _imap_processes(self, fn, items, progress):
+        """Results in item order; at most STREAM_WINDOW items per worker are submitted ahead of the next
+        one to hand out, so a slow item holds back only that many finished results."""
         from concurrent.futures import FIRST_COMPLETED, wait
 
-        results: list = [None] * len(items)
         pool = self._processes()
-        pending = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        window = STREAM_WINDOW * self.workers
+        pending: dict = {}       # future -> item index
+        ready: dict = {}         # item index -> result, finished out of order
+        submitted = handed = 0
         try:
-            while pending:
+            while handed < len(items):
+                while submitted < len(items) and submitted - handed < window:
+                    pending[pool.submit(fn, items[submitted])] = submitted
+                    submitted += 1
+                if handed in ready:
+                    yield ready.pop(handed)
+                    handed += 1
+                    continue
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     i = pending.pop(fut)
-                    results[i] = self._record(fut.result())
+                    ready[i] = self._record(fut.result())
                     progress.update()
-        except BaseException:
+        except BaseException:    # an item failed, or the caller stopped reading (its own error)
             for fut in pending:
                 fut.cancel()
             self._close_pool()   # a failed or broken pool is never reused
             raise
-        return results
 
     def _close_pool(self) -> None:
         if self._pool is not None:

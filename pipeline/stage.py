@@ -203,7 +203,7 @@ class Context:
     params: Any                     # pipeline.params.ParamView: declared keys only, read-only
     manifest: Any                   # ManifestGuard
     inputs: dict[str, InputArtifact]
-    mapper: Callable                # (fn, items, desc) -> list
+    mapper: Callable                # (fn, items, desc[, fresh=True]) -> list
     key: str = ""
     root: Path = Path(".")           # project root: data files named in params are relative to it
     resolve: Callable | None = None  # App.data_path: a relative data file under the project, else the code's
@@ -214,6 +214,7 @@ class Context:
     variant_overrides: dict[str, dict] = field(default_factory=dict)  # gathering stages: {variant: {dotted: value}}
     gathered: tuple[str, ...] = ()   # Stage.deps_all_variants
     declared: tuple[str, ...] = ()   # Stage.outputs + optional_outputs (empty: undeclared, anything goes)
+    streamer: Callable | None = None  # (fn, items, desc[, fresh=True]) -> iterator in item order; None: mapper's list
 
     def data_path(self, rel) -> Path:
         """The file a parameter names: absolute as given, else under the project root, falling back to the
@@ -254,19 +255,24 @@ class Context:
                                 f"deps_all_variants")
         return {k.partition(":")[2]: a for k, a in self.inputs.items() if k == dep or k.startswith(dep + ":")}
 
-    def map(self, fn, items: list, desc: str = "items", group=None) -> list:
+    def map(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False) -> list:
         """Fan out `fn` over plain-data items on the run's executor; results in item order. `group(item)`:
         items with equal groups are handed out one after another (stable), so a worker that holds one
-        group's resources at a time (e.g. one simulator per task) builds each once, not once per item."""
+        group's resources at a time (e.g. one simulator per task) builds each once, not once per item.
+        `fresh`: the items need none of the resources this stage's earlier maps built; workers drop them."""
+        return list(self.imap(fn, items, desc, group=group, fresh=fresh))
+
+    def imap(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False):
+        """`map`, its results handed out one at a time in item order as they arrive: a stage that writes
+        each result and lets it go holds a few at a time (an episode's frames, its features), not all."""
         items = list(items)
-        if group is None:
-            return self.mapper(fn, items, f"{self.stage}: {desc}")
-        order = sorted(range(len(items)), key=lambda i: group(items[i]))
-        results = self.mapper(fn, [items[i] for i in order], f"{self.stage}: {desc}")
-        out: list = [None] * len(items)
-        for i, r in zip(order, results):
-            out[i] = r
-        return out
+        order = list(range(len(items)))
+        if group is not None:
+            order.sort(key=lambda i: group(items[i]))
+        kwargs = {"fresh": True} if fresh else {}
+        stream = self.streamer or (lambda *a, **kw: iter(self.mapper(*a, **kw)))
+        results = stream(fn, [items[i] for i in order], f"{self.stage}: {desc}", **kwargs)
+        return _in_order(order, results)
 
     def log(self, message: str) -> None:
         print(f"[{self.stage}] {message}", file=sys.stderr, flush=True)
@@ -292,6 +298,17 @@ class Context:
                             "ok": bool(condition)})
         if not condition:
             raise CheckFailed(f"stage '{self.stage}': check '{name}' failed: {detail}")
+
+
+def _in_order(order: list[int], results):
+    """Results that come in the order `order` (item indices), handed out in item order."""
+    ready: dict = {}
+    nxt = 0
+    for i, r in zip(order, results):
+        ready[i] = r
+        while nxt in ready:
+            yield ready.pop(nxt)
+            nxt += 1
 
 
 def _equal(a, b, tol: float) -> bool:

@@ -43,7 +43,8 @@ def run(ctx):
     # behaviour cloning as one job reading the feature files (the stage holds no examples itself)
     (res,) = ctx.map(train_base_job, [{"feature_dir": str(ctx.out), "rows": feature_rows, "tasks": tasks,
                                        "chunk": base["chunk"], "stride": base["stride"], "architecture": base["architecture"],
-                                       "size": base["size"], "settings": settings.to_dict()}], desc="base training")
+                                       "size": base["size"], "settings": settings.to_dict()}], desc="base training",
+                    fresh=True)
     trained = res["trained"]
     save_base(ctx.out, trained, encoder=dict(enc), benchmark=bench["name"],
               extra={"demos_per_task": base["demos"], "demo_set": base["demo_set"], "size": base["size"],
@@ -63,7 +64,7 @@ def _demonstrations(ctx, p: dict) -> list[dict]:
     bench, base = p["benchmark"], p["base"]
     items = [dict(i, stride=base["stride"]) for i in
              episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
-    rows, records = write_episodes(ctx, ctx.map(collect_episode, items, desc="demonstrations", group=by_task), "demos")
+    rows, records = write_episodes(ctx, ctx.imap(collect_episode, items, desc="demonstrations", group=by_task), "demos")
     COLLECT_EPISODES.write(ctx.output("demos.csv"), rows)
     ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
     ctx.check("demonstrations", len(bench["tasks"]) * base["demos"], len(rows))
@@ -77,9 +78,10 @@ def _demonstrations(ctx, p: dict) -> list[dict]:
 def _demo_features(ctx, ok: list[dict], enc: dict) -> list[dict]:
     """The base's own frozen-encoder features of the successful demonstrations (demo_features/,
     demo_features.csv); returns the table's rows."""
-    feats = ctx.map(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
-                                      "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
-                    desc="demonstration features")
+    # fresh: the demonstrations' simulators go first; each episode's features are written as they arrive
+    feats = ctx.imap(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
+                                       "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
+                     desc="demonstration features", fresh=True)
     feature_rows = []
     for r, f in zip(ok, feats):
         ctx.check(f"frames of {r['init_id']}", r["frames"], len(f["frame_steps"]))
@@ -87,7 +89,6 @@ def _demo_features(ctx, ok: list[dict], enc: dict) -> list[dict]:
         save_file(f, str(ctx.output(rel)))
         feature_rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(f["frame_steps"]),
                              "steps": len(f["actions"])})
-    del feats
     FEATURES.write(ctx.output("demo_features.csv"), feature_rows)
     return feature_rows
 

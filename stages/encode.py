@@ -13,17 +13,17 @@ def run(ctx):
     episodes = [r for r in COLLECT_EPISODES.read(col.file("episodes.csv")) if r["success"] == 1]
     items = [{"path": str(col.file(r["file"])), "encoder": p["encoder"], "grid": p["grid"],
               "backend": p["backend"], "theia_path": p["theia_path"]} for r in episodes]
-    results = ctx.map(encode_episode, items, desc="episodes")
-    rows = []
-    for r, arrays in zip(episodes, results):
+    rows, shape = [], ()
+    # each episode's features are written as they arrive and let go (ctx.imap): the stage holds one or a few
+    for r, arrays in zip(episodes, ctx.imap(encode_episode, items, desc="episodes")):
         rel = r["file"].replace("episodes/", "features/").replace(".mcap", ".safetensors")
         save_file(arrays, str(ctx.output(rel)))
         rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(arrays["frame_steps"]),
                      "steps": len(arrays["actions"])})
         ctx.check(f"frames of {r['init_id']}", r["frames"], len(arrays["frame_steps"]))
         ctx.check(f"steps of {r['init_id']}", r["steps"], len(arrays["actions"]))
+        shape = shape or arrays["features"].shape[1:]
     FEATURES.write(ctx.output("features.csv"), rows)
-    shape = results[0]["features"].shape[1:] if results else ()
     ctx.count("episodes", len(rows))
     ctx.count("frames", sum(r["frames"] for r in rows))
     ctx.count("feature_shape", list(shape))

@@ -31,7 +31,8 @@ def run(ctx):
     # member 0 also fits the App. D embedding-risk bank (its training embeddings per task, CDF calibrated
     # on validation), in its worker
     jobs = [dict(job, member=k, partition=p.to_dict(), seed=tp["seed"] + k, risk_bank=k == 0) for k, p in enumerate(parts)]
-    results = ctx.map(train_job, jobs, desc="members")
+    # fresh workers: a member's training peak (its batch's activations) does not sit on what encoding left
+    results = ctx.map(train_job, jobs, desc="members", fresh=True)
     curves = []
     for k, res in enumerate(results):
         m = res["member"]

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "0a0a023aeb819f84ed811098be1bcf336f4d73e4a680aae609ea164af1f360aa")
+PINNED = (4, "f668cff4f5436c36bfa0d10511c43d84005bbd7d68f5ba235c467bb41bfef5be")
 
 
 def shaping_hash() -> str:

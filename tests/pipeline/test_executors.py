@@ -131,3 +131,106 @@ def hold_forever(item):
     block[::4096] = b"x" * len(block[::4096])   # touch every page so it is resident
     _FOREVER.append(block)
     return item
+
+
+def slow_first(item):
+    """Item 0 finishes last: the items after it are done (and buffered) before it."""
+    import time
+
+    time.sleep(0.6 if item == 0 else 0.01)
+    return item, os.getpid()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_imap_hands_results_out_in_item_order_as_they_arrive(workers):
+    ex = Executor("local", workers)
+    try:
+        stream = ex.imap(slow_first, list(range(12)))
+        first = next(stream)
+        rest = list(stream)
+    finally:
+        ex.close()
+    assert [i for i, _ in [first, *rest]] == list(range(12))
+    assert ex.map(pid_of, []) == [] and list(ex.imap(pid_of, [])) == []
+
+
+def test_imap_keeps_a_bounded_number_of_items_ahead_of_the_slowest(monkeypatch):
+    """With item 0 slow, at most STREAM_WINDOW per worker are submitted before it is handed out."""
+    import pipeline.executors as executors
+
+    monkeypatch.setattr(executors, "STREAM_WINDOW", 2)
+    ex = Executor("local", 2)
+    submitted = []
+    try:
+        pool = ex._processes()
+        real = pool.submit
+        monkeypatch.setattr(pool, "submit", lambda fn, item: submitted.append(item) or real(fn, item))
+        stream = ex.imap(slow_first, list(range(10)))
+        assert next(stream)[0] == 0
+        ahead = len(submitted)
+        assert [i for i, _ in stream] == list(range(1, 10))
+    finally:
+        ex.close()
+    assert ahead <= 2 * 2 + 1 and submitted == list(range(10))
+
+
+def test_a_failing_item_in_imap_closes_the_pool_and_raises():
+    ex = Executor("local", 2)
+    try:
+        got = []
+        with pytest.raises(ValueError, match="item 2 failed"):
+            for r in ex.imap(boom, list(range(5))):
+                got.append(r)
+        assert got in ([], [0], [0, 1]) and ex._pool is None   # what came before the failure, in order
+        assert ex.map(boom, [0, 1, 3]) == [0, 1, 3]
+    finally:
+        ex.close()
+
+
+def hold_where(item):
+    return os.getpid(), hold(item)
+
+
+def _counts(results) -> dict[int, list[int]]:
+    out: dict[int, list[int]] = {}
+    for pid, n in results:
+        out.setdefault(pid, []).append(n)
+    return {pid: sorted(ns) for pid, ns in out.items()}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_fresh_map_starts_from_nothing_within_its_scope(workers):
+    """Per process, a map's items count on from what the scope's earlier maps held, a fresh map's from 0."""
+    ex = Executor("local", workers, release=f"{__name__}:release_held")
+    try:
+        ex.begin("stage")
+        first = _counts(ex.map(hold_where, [8] * 4))
+        kept = _counts(ex.map(hold_where, [1] * 4))
+        fresh = _counts(ex.map(hold_where, [1] * 4, fresh=True))
+        after = _counts(ex.map(hold_where, [1] * 4))       # the fresh map's scope goes on
+    finally:
+        ex.close()
+        release_held()
+
+    def continues(later, earlier):
+        return all(ns == list(range(len(earlier.get(pid, [])) + 1, len(earlier.get(pid, [])) + len(ns) + 1))
+                   for pid, ns in later.items())
+
+    assert continues(kept, first) and continues(after, fresh)
+    assert continues(fresh, {}) and sum(map(len, first.values())) == 4
+    if workers == 1:   # in process: the same process let go of what it held
+        assert set(fresh) == set(first) == {os.getpid()}
+    else:              # fresh worker processes
+        assert not set(fresh) & (set(first) | set(kept))
+
+
+def test_a_fresh_map_runs_in_fresh_workers():
+    ex = Executor("local", 2, release=f"{__name__}:release_held")
+    try:
+        ex.begin("stage")
+        warm = {p for _, p in ex.map(pid_of, list(range(4)))}
+        fresh = {p for _, p in ex.map(pid_of, list(range(4)), fresh=True)}
+        after = {p for _, p in ex.map(pid_of, list(range(4)))}   # the fresh workers stay warm after it
+    finally:
+        ex.close()
+    assert ex.recycled == 1 and warm and fresh and not fresh & warm and after <= fresh

@@ -87,7 +87,7 @@ def reproduce(stage: str, chain: str, store: Path, out: Path) -> None:
     out.mkdir()
     ctx = Context(stage=stage, out=out, params=params_view(meta["parts"]["params"], stage),
                   manifest=ManifestGuard(_Named(meta["manifest"]), stage, spec.reads_manifest_name),
-                  inputs=inputs, mapper=lambda fn, items, desc: [fn(i) for i in items], key=meta["key"], root=ROOT,
+                  inputs=inputs, mapper=lambda fn, items, desc, **kw: [fn(i) for i in items], key=meta["key"], root=ROOT,
                   variant=meta.get("variant", ""), declared=(*spec.outputs, *spec.optional_outputs))
     module, _, function = spec.run.partition(":")
     getattr(importlib.import_module(module), function)(ctx)
