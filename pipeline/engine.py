@@ -307,7 +307,7 @@ class Engine:
             params = params_view(res.parts["params"], name)
             ctx = Context(stage=name, out=tmp, params=params,
                           manifest=ManifestGuard(self.manifest, name, stage.reads_manifest_name),
-                          inputs=inputs, mapper=self.executor.map, streamer=self.executor.imap, key=res.key, root=self.app.project,
+                          inputs=inputs, mapper=self.executor.map, streamer=self.executor.imap_unordered, key=res.key, root=self.app.project,
                           resolve=self.app.data_path,
                           variant=inst.variant, variant_overrides=res.parts.get("variants", {}),
                           gathered=stage.deps_all_variants, declared=(*stage.outputs, *stage.optional_outputs))

@@ -14,8 +14,9 @@ cannot give back (imported libraries, allocator fragmentation) stays with it, so
 before a map of one item, local workers resident above `recycle_mb` are let go (the next map starts
 fresh ones). A `fresh` map is a scope of its own within the stage's, run by fresh workers (its items
 need nothing that ran before them, and their peak should not sit on another's leftovers). With more than one worker every item runs in a worker, a lone one too, so
-the calling process, which lives for the whole run, does not grow with the items' work; `imap` hands
-results out one at a time in item order, so a caller that writes and drops each holds a few, not all. Ray (a local one or an existing
+the calling process, which lives for the whole run, does not grow with the items' work;
+`imap_unordered` hands (index, result) pairs out as items finish, so a caller that writes and drops
+each holds the few it has not read yet, not all. Ray (a local one or an existing
 cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
 """
 from __future__ import annotations
@@ -30,7 +31,6 @@ from pipeline.progress import Progress
 EXECUTORS = ("local", "ray")
 RAY_RETRIES = 3       # an item lost with its Ray worker or node is re-run this often
 RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
-STREAM_WINDOW = 4     # imap: items in flight per worker ahead of the next result handed out
 
 
 def default_workers() -> int:
@@ -152,11 +152,15 @@ class Executor:
         """`fn` over `items`, results in item order. `fresh`: these items need none of what ran before them
         (a stage's demonstrations, then their features; training after encoding) and run in fresh workers
         (in process, with --workers 1, after the process released its resources)."""
-        return list(self.imap(fn, items, desc, fresh=fresh))
+        out: list = [None] * len(items)
+        for i, result in self.imap_unordered(fn, items, desc, fresh=fresh):
+            out[i] = result
+        return out
 
-    def imap(self, fn, items: list, desc: str = "items", fresh: bool = False):
-        """`map`'s results one at a time, in item order, as they arrive: a caller that writes each result
-        and drops it holds a few at a time, never all of them (on Ray: all of them, then one at a time)."""
+    def imap_unordered(self, fn, items: list, desc: str = "items", fresh: bool = False):
+        """(item index, result) pairs as the items finish, every item submitted at once (no worker waits on
+        a slow one): a caller that writes each result and drops it holds the finished ones it has not
+        read yet, never all of them (on Ray: all of them, then one at a time)."""
         items = list(items)
         progress = Progress(desc, len(items))
         if not items:
@@ -167,7 +171,7 @@ class Executor:
                 from pipeline.ray_cluster import RayCluster
 
                 self._ray = RayCluster(self.ray_address, self.workers, self.deployment, self.ray_retries)
-            return iter(self._ray.map(call, items, desc, progress, self._record))
+            return enumerate(self._ray.map(call, items, desc, progress, self._record))
         if self.workers == 1:
             return self._imap_here(call, items, progress)
         if len(items) == 1 and not fresh:
@@ -188,8 +192,8 @@ class Executor:
         return self._scope
 
     def _imap_here(self, call, items, progress):
-        for item in items:
-            yield self._record(call(item))
+        for i, item in enumerate(items):
+            yield i, self._record(call(item))
             progress.update()
 
     def _shed_idle_workers(self) -> None:
@@ -213,29 +217,18 @@ class Executor:
         return self._pool
 
     def _imap_processes(self, fn, items, progress):
-        """Results in item order; at most STREAM_WINDOW items per worker are submitted ahead of the next
-        one to hand out, so a slow item holds back only that many finished results."""
         from concurrent.futures import FIRST_COMPLETED, wait
 
         pool = self._processes()
-        window = STREAM_WINDOW * self.workers
-        pending: dict = {}       # future -> item index
-        ready: dict = {}         # item index -> result, finished out of order
-        submitted = handed = 0
+        pending = {pool.submit(fn, item): i for i, item in enumerate(items)}
         try:
-            while handed < len(items):
-                while submitted < len(items) and submitted - handed < window:
-                    pending[pool.submit(fn, items[submitted])] = submitted
-                    submitted += 1
-                if handed in ready:
-                    yield ready.pop(handed)
-                    handed += 1
-                    continue
+            while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
+                for fut in sorted(done, key=pending.get):   # several at once: in item order
                     i = pending.pop(fut)
-                    ready[i] = self._record(fut.result())
+                    result = self._record(fut.result())
                     progress.update()
+                    yield i, result
         except BaseException:    # an item failed, or the caller stopped reading (its own error)
             for fut in pending:
                 fut.cancel()

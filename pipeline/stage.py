@@ -214,7 +214,7 @@ class Context:
     variant_overrides: dict[str, dict] = field(default_factory=dict)  # gathering stages: {variant: {dotted: value}}
     gathered: tuple[str, ...] = ()   # Stage.deps_all_variants
     declared: tuple[str, ...] = ()   # Stage.outputs + optional_outputs (empty: undeclared, anything goes)
-    streamer: Callable | None = None  # (fn, items, desc[, fresh=True]) -> iterator in item order; None: mapper's list
+    streamer: Callable | None = None  # (fn, items, desc[, fresh=True]) -> (index, result) as they finish; None: mapper's
 
     def data_path(self, rel) -> Path:
         """The file a parameter names: absolute as given, else under the project root, falling back to the
@@ -260,19 +260,26 @@ class Context:
         items with equal groups are handed out one after another (stable), so a worker that holds one
         group's resources at a time (e.g. one simulator per task) builds each once, not once per item.
         `fresh`: the items need none of the resources this stage's earlier maps built; workers drop them."""
-        return list(self.imap(fn, items, desc, group=group, fresh=fresh))
+        items = list(items)
+        out: list = [None] * len(items)
+        for i, result in self.imap_unordered(fn, items, desc, group=group, fresh=fresh):
+            out[i] = result
+        return out
 
-    def imap(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False):
-        """`map`, its results handed out one at a time in item order as they arrive: a stage that writes
-        each result and lets it go holds a few at a time (an episode's frames, its features), not all."""
+    def imap_unordered(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False):
+        """`map`'s results as (item index, result) pairs in the order the items finish: a stage that writes
+        each result's file and keeps only its small row holds a few results at a time (an episode's
+        frames, its features), not all, and puts the rows in item order itself."""
         items = list(items)
         order = list(range(len(items)))
         if group is not None:
             order.sort(key=lambda i: group(items[i]))
         kwargs = {"fresh": True} if fresh else {}
-        stream = self.streamer or (lambda *a, **kw: iter(self.mapper(*a, **kw)))
-        results = stream(fn, [items[i] for i in order], f"{self.stage}: {desc}", **kwargs)
-        return _in_order(order, results)
+        if self.streamer is None:
+            results = enumerate(self.mapper(fn, [items[i] for i in order], f"{self.stage}: {desc}", **kwargs))
+        else:
+            results = self.streamer(fn, [items[i] for i in order], f"{self.stage}: {desc}", **kwargs)
+        return ((order[j], result) for j, result in results)
 
     def log(self, message: str) -> None:
         print(f"[{self.stage}] {message}", file=sys.stderr, flush=True)
@@ -298,17 +305,6 @@ class Context:
                             "ok": bool(condition)})
         if not condition:
             raise CheckFailed(f"stage '{self.stage}': check '{name}' failed: {detail}")
-
-
-def _in_order(order: list[int], results):
-    """Results that come in the order `order` (item indices), handed out in item order."""
-    ready: dict = {}
-    nxt = 0
-    for i, r in zip(order, results):
-        ready[i] = r
-        while nxt in ready:
-            yield ready.pop(nxt)
-            nxt += 1
 
 
 def _equal(a, b, tol: float) -> bool:

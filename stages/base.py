@@ -64,7 +64,7 @@ def _demonstrations(ctx, p: dict) -> list[dict]:
     bench, base = p["benchmark"], p["base"]
     items = [dict(i, stride=base["stride"]) for i in
              episode_items(p, policy="teacher", split=base["demo_set"], attempts=base["demos"])]
-    rows, records = write_episodes(ctx, ctx.imap(collect_episode, items, desc="demonstrations", group=by_task), "demos")
+    rows, records = write_episodes(ctx, ctx.imap_unordered(collect_episode, items, desc="demonstrations", group=by_task), "demos")
     COLLECT_EPISODES.write(ctx.output("demos.csv"), rows)
     ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
     ctx.check("demonstrations", len(bench["tasks"]) * base["demos"], len(rows))
@@ -79,16 +79,19 @@ def _demo_features(ctx, ok: list[dict], enc: dict) -> list[dict]:
     """The base's own frozen-encoder features of the successful demonstrations (demo_features/,
     demo_features.csv); returns the table's rows."""
     # fresh: the demonstrations' simulators go first; each episode's features are written as they arrive
-    feats = ctx.imap(encode_episode, [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
-                                       "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok],
-                     desc="demonstration features", fresh=True)
-    feature_rows = []
-    for r, f in zip(ok, feats):
-        ctx.check(f"frames of {r['init_id']}", r["frames"], len(f["frame_steps"]))
-        rel = r["file"].replace("demos/", "demo_features/", 1).replace(".mcap", ".safetensors")
+    items = [{"path": str(ctx.output(r["file"])), "encoder": enc["encoder"], "grid": enc["grid"],
+              "backend": enc["backend"], "theia_path": enc["theia_path"]} for r in ok]
+    done = []
+    for i, f in ctx.imap_unordered(encode_episode, items, desc="demonstration features", fresh=True):
+        rel = ok[i]["file"].replace("demos/", "demo_features/", 1).replace(".mcap", ".safetensors")
         save_file(f, str(ctx.output(rel)))
-        feature_rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": len(f["frame_steps"]),
-                             "steps": len(f["actions"])})
+        done.append((i, rel, len(f["frame_steps"]), len(f["actions"])))
+    done.sort(key=lambda d: d[0])
+    feature_rows = []
+    for i, rel, frames, steps in done:
+        r = ok[i]
+        ctx.check(f"frames of {r['init_id']}", r["frames"], frames)
+        feature_rows.append({"task": r["task"], "init_id": r["init_id"], "file": rel, "frames": frames, "steps": steps})
     FEATURES.write(ctx.output("demo_features.csv"), feature_rows)
     return feature_rows
 

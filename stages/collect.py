@@ -19,7 +19,7 @@ def run(ctx):
     if col["source"] != "simulator":   # collect.source = "lerobot:PATH": a recorded dataset, no rollouts
         return run_import(ctx)
     items = episode_items(ctx.params, policy=base_policy(ctx), split=init["train_set"], attempts=col["attempts"])
-    rows, records = write_episodes(ctx, ctx.imap(collect_episode, items, desc="episodes", group=by_task), "episodes")
+    rows, records = write_episodes(ctx, ctx.imap_unordered(collect_episode, items, desc="episodes", group=by_task), "episodes")
     COLLECT_EPISODES.write(ctx.output("episodes.csv"), rows)
     ctx.output("initial_states.json").write_text(json.dumps(records, sort_keys=True) + "\n")
 

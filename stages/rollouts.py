@@ -18,15 +18,16 @@ def episode_items(p: dict, *, policy: str, split: str, attempts: int) -> list[di
 
 
 def write_episodes(ctx, results, folder: str) -> tuple[list[dict], list[dict]]:
-    """Each result's MCAP as <folder>/<task>/<index>.mcap; (CSV rows with their file, initial-state records)."""
-    rows, records = [], []
-    for res in results:
+    """Each result's MCAP as <folder>/<task>/<index>.mcap, written as the (item index, result) pairs of
+    ctx.imap_unordered arrive; (CSV rows with their file, initial-state records), in item order."""
+    done = []
+    for i, res in results:
         row = dict(res["row"])
         row["file"] = f"{folder}/{row['task']}/{row['index']:04d}.mcap"
         ctx.output(row["file"]).write_bytes(res["mcap"])
-        rows.append(row)
-        records.append(dict(res["record"], state=[float(x) for x in res["record"]["state"]]))
-    return rows, records
+        done.append((i, row, dict(res["record"], state=[float(x) for x in res["record"]["state"]])))
+    done.sort(key=lambda d: d[0])
+    return [row for _, row, _ in done], [record for _, _, record in done]
 
 
 def teacher_suites(bench: dict) -> dict[str, list[str]]:

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "f668cff4f5436c36bfa0d10511c43d84005bbd7d68f5ba235c467bb41bfef5be")
+PINNED = (4, "dc6138baafcb419e76079fb08ace07f5e9e49439d0b3be144c77d6f7e8edf621")
 
 
 def shaping_hash() -> str:

@@ -134,54 +134,41 @@ def hold_forever(item):
 
 
 def slow_first(item):
-    """Item 0 finishes last: the items after it are done (and buffered) before it."""
+    """Item 0 finishes last: the items after it are done before it."""
     import time
 
-    time.sleep(0.6 if item == 0 else 0.01)
+    time.sleep(1.5 if item == 0 else 0.01)
     return item, os.getpid()
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_imap_hands_results_out_in_item_order_as_they_arrive(workers):
-    ex = Executor("local", workers)
-    try:
-        stream = ex.imap(slow_first, list(range(12)))
-        first = next(stream)
-        rest = list(stream)
-    finally:
-        ex.close()
-    assert [i for i, _ in [first, *rest]] == list(range(12))
-    assert ex.map(pid_of, []) == [] and list(ex.imap(pid_of, [])) == []
-
-
-def test_imap_keeps_a_bounded_number_of_items_ahead_of_the_slowest(monkeypatch):
-    """With item 0 slow, at most STREAM_WINDOW per worker are submitted before it is handed out."""
-    import pipeline.executors as executors
-
-    monkeypatch.setattr(executors, "STREAM_WINDOW", 2)
+def test_imap_unordered_hands_results_out_as_they_finish_and_never_waits_on_a_slow_one():
     ex = Executor("local", 2)
-    submitted = []
     try:
-        pool = ex._processes()
-        real = pool.submit
-        monkeypatch.setattr(pool, "submit", lambda fn, item: submitted.append(item) or real(fn, item))
-        stream = ex.imap(slow_first, list(range(10)))
-        assert next(stream)[0] == 0
-        ahead = len(submitted)
-        assert [i for i, _ in stream] == list(range(1, 10))
+        pairs = list(ex.imap_unordered(slow_first, list(range(12))))
     finally:
         ex.close()
-    assert ahead <= 2 * 2 + 1 and submitted == list(range(10))
+    assert sorted(i for i, _ in pairs) == list(range(12)) and all(i == r[0] for i, r in pairs)
+    # item 0 took 1.5 s on one worker while the other ran the rest: it comes last, nothing waited on it
+    assert pairs[-1][0] == 0
 
 
-def test_a_failing_item_in_imap_closes_the_pool_and_raises():
+def test_imap_unordered_with_one_worker_runs_in_item_order_here():
+    ex = Executor("local", 1)
+    try:
+        assert list(ex.imap_unordered(pid_of, [5, 6])) == [(0, (5, os.getpid())), (1, (6, os.getpid()))]
+        assert list(ex.imap_unordered(pid_of, [])) == [] and ex.map(pid_of, []) == []
+    finally:
+        ex.close()
+
+
+def test_a_failing_item_in_imap_unordered_closes_the_pool_and_raises():
     ex = Executor("local", 2)
     try:
         got = []
         with pytest.raises(ValueError, match="item 2 failed"):
-            for r in ex.imap(boom, list(range(5))):
-                got.append(r)
-        assert got in ([], [0], [0, 1]) and ex._pool is None   # what came before the failure, in order
+            for pair in ex.imap_unordered(boom, list(range(5))):
+                got.append(pair)
+        assert 2 not in {i for i, _ in got} and ex._pool is None
         assert ex.map(boom, [0, 1, 3]) == [0, 1, 3]
     finally:
         ex.close()

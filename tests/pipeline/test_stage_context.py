@@ -51,21 +51,21 @@ def test_every_stage_declares_its_outputs_and_writes_through_them():
     assert not literal, literal   # ctx.output("name") checks the name against the declaration
 
 
-def test_imap_hands_grouped_results_out_in_item_order_and_passes_fresh_on(tmp_path):
+def test_imap_unordered_names_each_result_by_its_item_and_passes_fresh_on(tmp_path):
     calls = []
 
     def streamer(fn, items, desc, **kw):
         calls.append(kw)
-        return (fn(it) for it in items)
+        return reversed(list(enumerate(fn(it) for it in items)))   # finishing in any order
 
     ctx = Context(stage="s", out=tmp_path, params={}, manifest=None, inputs={}, mapper=None, key="k", root=tmp_path,
                   streamer=streamer)
     items = [{"task": t, "i": i} for i, t in enumerate("abcabcab")]
-    stream = ctx.imap(lambda it: it["i"], items, group=lambda it: it["task"])
-    assert next(stream) == 0 and list(stream) == list(range(1, 8))
-    assert ctx.map(lambda it: it["i"], items, fresh=True) == list(range(8))
+    pairs = list(ctx.imap_unordered(lambda it: it["i"], items, group=lambda it: it["task"]))
+    assert sorted(pairs) == [(i, i) for i in range(8)] and pairs != sorted(pairs)
+    assert ctx.map(lambda it: it["i"] * 10, items, group=lambda it: it["task"], fresh=True) == [i * 10 for i in range(8)]
     assert calls == [{}, {"fresh": True}]
-    # without a streamer, the mapper's list is handed out
+    # without a streamer, the mapper's list is handed out in item order
     plain = Context(stage="s", out=tmp_path, params={}, manifest=None, inputs={}, key="k", root=tmp_path,
                     mapper=lambda fn, items, desc: [fn(it) for it in items])
-    assert list(plain.imap(lambda it: it["i"] * 2, items[:3])) == [0, 2, 4]
+    assert list(plain.imap_unordered(lambda it: it["i"] * 2, items[:3])) == [(0, 0), (1, 2), (2, 4)]
