@@ -259,7 +259,7 @@ class Context:
         """Fan out `fn` over plain-data items on the run's executor; results in item order. `group(item)`:
         items with equal groups are handed out one after another (stable), so a worker that holds one
         group's resources at a time (e.g. one simulator per task) builds each once, not once per item.
-        `fresh`: the items need none of the resources this stage's earlier maps built; workers drop them."""
+        `fresh`: the items need nothing that ran before them; they run in fresh worker processes."""
         items = list(items)
         out: list = [None] * len(items)
         for i, result in self.imap_unordered(fn, items, desc, group=group, fresh=fresh):
