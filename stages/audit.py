@@ -6,7 +6,8 @@ from __future__ import annotations
 import json
 
 from ulap.io.tables import AUDIT
-from ulap.sim.initial_states import audit_disjoint, make_initial_states
+from ulap.jobs.envs import initial_states_job
+from ulap.sim.initial_states import audit_disjoint
 
 
 def eval_tasks(evaluate: dict) -> list[str]:
@@ -23,15 +24,14 @@ def run(ctx):
     base = ctx.input("base")
     if "initial_states.json" in base.files:   # a learned base's demonstrations are training data too
         train += json.loads(base.file("initial_states.json").read_text())
-    records = []
+    items = []
     for task in eval_tasks(ev):
         count = init["eval_count"]
         if ev.get("latency") and task == ev["latency"]["task"]:
             count = max(count, ev["latency"]["episodes"])
-        records += make_initial_states(ctx.params["benchmark"]["name"], task, init["eval_set"], count,
-                                       init["eval_seed"], init["eval_placement"])
-    for r in records:
-        r["state"] = [float(x) for x in r["state"]]
+        items.append({"benchmark": ctx.params["benchmark"]["name"], "task": task, "set": init["eval_set"],
+                      "count": count, "seed": init["eval_seed"], "placement": init["eval_placement"]})
+    records = [r for task_records in ctx.map(initial_states_job, items, desc="eval states") for r in task_records]
     train = [r for r in train if r["task"] in {e["task"] for e in records}]
     train, skipped = comparable(train, records)
     report = audit_disjoint(train, records, tol=ctx.params["audit"]["tolerance"])

@@ -6,14 +6,25 @@ from __future__ import annotations
 from ulap.jobs.cache import cached
 from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv
 from ulap.sim.disturbances import Disturbances
-from ulap.sim.initial_states import make_record, record_benchmark, reset_to_record
+from ulap.sim.initial_states import make_initial_states, make_record, record_benchmark, reset_to_record
 from ulap.sim.registry import make_env
 from ulap.sim.robosuite_env import SimEnv
 
 __all__ = ["DEFAULT_PLACEMENT", "ROBOSUITE", "action_dim", "action_layout", "benchmark_metadata", "disturbances_of",
-           "env_for", "make_record", "record_benchmark", "reset_to_record", "task_info"]
+           "env_for", "initial_states_job", "make_record", "record_benchmark", "reset_to_record", "task_info"]
 
 ROBOSUITE = "robosuite"
+
+
+def initial_states_job(item: dict) -> list[dict]:
+    """The initial-state records of one task's set (item: benchmark, task, set, count, seed, placement),
+    states as float lists: the audit draws them in workers, so the long-lived main process never builds
+    a simulator."""
+    records = make_initial_states(item["benchmark"], item["task"], item["set"], item["count"], item["seed"],
+                                  item["placement"])
+    for r in records:
+        r["state"] = [float(x) for x in r["state"]]
+    return records
 
 
 def disturbances_of(spec) -> Disturbances | None:

@@ -1,7 +1,8 @@
 """Offscreen camera rendering for SimEnv with fast settings measured on a llvmpipe (software GL) machine.
 
 Fast: no multisampling (offsamples 0), offscreen buffer = image size, reflections off, the robot
-pedestal's 33k-face mesh hidden (it sits mostly behind the table in both cameras). The GL
+pedestal's 33k-face mesh hidden (it sits mostly behind the table in both cameras), no shadow map
+where no light casts a shadow (robosuite's scenes). The GL
 context is made current before every frame, so frames stay valid when another context was
 freed in the same process (the silent-garbage failure mode of robosuite's `sim.render`).
 `RenderSettings.default()` mimics robosuite's own offscreen settings for benchmarking.
@@ -54,6 +55,11 @@ def check_size(size: int, where: str = "camera_size") -> int:
     return int(size)
 
 
+def casts_shadows(model: mujoco.MjModel) -> bool:
+    """Whether any light of the model casts a shadow (robosuite's scenes: none; MetaWorld's, SO-101's: yes)."""
+    return bool(model.light_castshadow.any())
+
+
 def _release_current(gl) -> None:
     """Leave no context current between frames: a foreign context freed later without making
     itself current (robosuite's MjRenderContext.__del__) then cannot delete our GL objects."""
@@ -88,6 +94,10 @@ class CameraRenderer:
         model.vis.global_.offwidth, model.vis.global_.offheight = bw, bh
         if settings.offsamples is not None:
             model.vis.quality.offsamples = settings.offsamples
+        if not casts_shadows(model):
+            # the shadow map is never drawn, so MjrContext allocates none (robosuite's 4096^2 map held
+            # 64 MB per process on llvmpipe); the pixels are the same
+            model.vis.quality.shadowsize = 0
         for name in settings.hidden:  # group 5 is not drawn (visual only: physics ignores geom_group)
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
             if gid >= 0:

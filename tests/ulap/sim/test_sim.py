@@ -253,6 +253,27 @@ def test_audit_tolerance_is_l_infinity():
         audit_disjoint(tr + [{"id": "t1", "task": "x", "state": np.zeros(4)}], near)
 
 
+def test_no_shadow_map_without_shadow_casting_lights(lift, monkeypatch):
+    """robosuite's lights cast no shadow: the renderer allocates no shadow map and the frames are the
+    same bytes as with MuJoCo's default 4096^2 map."""
+    import ulap.sim.render as render
+
+    lift.reset(5)
+    model, data = lift._env.sim.model._model, lift._env.sim.data._data
+    assert not render.casts_shadows(model)
+    ours = render.CameraRenderer(model, SIZE)
+    assert ours._con.shadowSize == 0
+    frames = [ours.render(data, c) for c in ("agentview", "robot0_eye_in_hand")]
+    monkeypatch.setattr(render, "casts_shadows", lambda m: True)
+    model.vis.quality.shadowsize = 4096
+    with_map = render.CameraRenderer(model, SIZE)
+    assert with_map._con.shadowSize == 4096
+    for cam, frame in zip(("agentview", "robot0_eye_in_hand"), frames):
+        assert np.array_equal(with_map.render(data, cam), frame), cam
+    with_map.close()
+    ours.close()
+
+
 def test_render_settings_default_vs_fast():
     assert RenderSettings.default().reflection and RenderSettings.default().offsamples is None
     fast = RenderSettings.fast()
