@@ -1,0 +1,35 @@
+"""[train]: the ULAP ensemble the `train` stage fits (stages/train.py)."""
+from __future__ import annotations
+
+from pydantic import Field, model_validator
+
+from stages.config.section import Section
+
+
+class TrainModel(Section):
+    """Predictor ablations (paper App. "Ablation studies", input ablations); the token grid is encode.grid."""
+    state_mlp: bool = True                              # False: no state MLP branch (trunk summary only)
+    history: bool = True                                # False: no executed-action history in either branch
+
+
+class Train(Section):
+    model: TrainModel = TrainModel()
+    members: int = Field(2, ge=1, le=8)                 # paper: 2 (4 for CALVIN)
+    epochs: int = Field(120, ge=1)                      # paper: 120
+    warmup_epochs: int = Field(8, ge=0)                 # paper: 8
+    batch_size: int = Field(96, ge=1)
+    lr: float = Field(6e-4, gt=0)
+    weight_decay: float = Field(0.05, ge=0)
+    seed: int = 0
+    split_seed: int = 0
+    threads: int = Field(2, ge=1)
+    max_train_examples: int = Field(0, ge=0)            # 0 = all; caps CPU time in small profiles
+    # predictor horizon: actions predicted = executed actions in its history; None = benchmark.chunk_length.
+    # Paper App. "LIBERO-Safety x pi0.5": five from the five previously executed (VLA chunks of ten)
+    horizon: int | None = Field(None, ge=1, le=64)
+
+    @model_validator(mode="after")
+    def _warmup(self):
+        if self.warmup_epochs >= self.epochs:
+            raise ValueError(f"train.warmup_epochs: expected < train.epochs ({self.epochs}), got {self.warmup_epochs}")
+        return self
