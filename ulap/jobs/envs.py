@@ -7,7 +7,7 @@ from ulap.jobs.cache import cached
 from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv
 from ulap.sim.disturbances import Disturbances
 from ulap.sim.initial_states import make_initial_states, make_record, record_benchmark, reset_to_record
-from ulap.sim.registry import make_env
+from ulap.sim.registry import get_benchmark, make_env
 from ulap.sim.robosuite_env import SimEnv
 
 __all__ = ["DEFAULT_PLACEMENT", "ROBOSUITE", "action_dim", "action_layout", "benchmark_metadata", "disturbances_of",
@@ -47,8 +47,8 @@ def env_for(benchmark: str, task: str, camera_size: int, disturbances=None) -> S
 
 def action_layout(benchmark: str, task: str):
     """The ActionLayout of a benchmark's task (for stages that build no env themselves, e.g. the
-    replay: ulap.analysis.offline.trajectories.trajectory(..., layout=))."""
-    return env_for(benchmark, task, 64).action
+    replay: ulap.analysis.offline.trajectories.trajectory(..., layout=)), without building a simulator."""
+    return get_benchmark(benchmark).action_layout(task)
 
 
 def action_dim(env) -> int:

@@ -321,6 +321,7 @@ class BenchmarkEnv(abc.ABC):
 class Benchmark(abc.ABC):
     name: str
     placements: tuple[str, ...] = (DEFAULT_PLACEMENT,)
+    action: ActionLayout                 # every task of a backend acts through one layout
 
     @abc.abstractmethod
     def suites(self) -> dict[str, tuple[str, ...]]:
@@ -342,6 +343,11 @@ class Benchmark(abc.ABC):
         if task in tasks:
             return tasks[task]
         raise closest_error(f"{self.name} task", task, tasks)
+
+    def action_layout(self, task: str) -> ActionLayout:
+        """The task's action layout, known without building its simulator."""
+        self.task(task)
+        return self.action
 
     def suite(self, suite: str) -> tuple[str, ...]:
         s = self.suites()

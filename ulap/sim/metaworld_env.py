@@ -133,6 +133,7 @@ ACTION = ActionLayout(dim=4, position=(0, 1, 2), rotation=(), gripper=(3,), low=
 
 class MetaWorldBenchmark(Benchmark):
     name = "metaworld"
+    action = ACTION
 
     def __init__(self):
         self._info = {}

@@ -35,6 +35,7 @@ SUITES: dict[str, tuple[str, ...]] = {
 
 class RobosuiteBenchmark(Benchmark):
     name = "robosuite"
+    action = ACTION
 
     def __init__(self):
         self._info = {}

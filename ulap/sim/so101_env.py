@@ -105,6 +105,7 @@ def _scale() -> float:
 class SO101Benchmark(Benchmark):
     name = "so101"
     placements = PLACEMENTS
+    action = _action_layout()
 
     def __init__(self):
         self._info = {TASK_ID: TaskInfo("so101", TASK_ID, "pick_place", 0, INSTRUCTION, MAX_STEPS)}

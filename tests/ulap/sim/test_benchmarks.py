@@ -81,6 +81,7 @@ def test_observation_contract(envs, bench, task):
         assert obs[key].shape == (SIZE, SIZE, 3) and obs[key].dtype == np.uint8 and obs[key].std() > 5, key
     a = env.action
     assert len(a.low) == a.dim and a.gripper and a.position == (0, 1, 2)
+    assert get_benchmark(bench).action_layout(task) == a   # known without a simulator (the replay's)
     for _ in range(3):
         env.step(np.zeros(a.dim))
     assert env.steps == 3
