@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 BENCHES = ["bench_engine.py", "bench_sim.py", "bench_ulap.py", "bench_train.py", "bench_eval.py", "bench_remote.py",
-           "bench_proxy.py"]
+           "bench_proxy.py", "bench_cluster.py"]
 
 
 def main() -> int:

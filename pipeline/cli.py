@@ -34,6 +34,10 @@ def build_parser(app: App) -> argparse.ArgumentParser:
     r.add_argument("--ray-code", choices=("ship", "installed"), default="ship",
                    help="on a cluster: send this project's code with the run (default), or use the copy installed "
                         "on the nodes (checked against this one's either way)")
+    r.add_argument("--ray-store", choices=("auto", "shared", "transfer"), default="auto",
+                   help="on a cluster: items read and write the artifact store by path where every node sees it "
+                        "(shared), else their files travel through Ray's object store (auto, the default); "
+                        "shared refuses a node that does not see it, transfer always ships")
     r.add_argument("--ray-retries", type=int, default=None, metavar="N",
                    help="re-run an item lost with its Ray worker or node up to N times (default: 3)")
     r.add_argument("--lock-wait", type=float, default=None, metavar="SECONDS",
@@ -137,7 +141,7 @@ def _dispatch(app: App, args) -> int:
         if args.ray_retries is not None and args.ray_retries < 0:
             raise PipelineError(f"--ray-retries: expected an integer >= 0, got {args.ray_retries}")
         executor = Executor(args.executor, args.workers, args.ray_address, ray_ship_code=args.ray_code == "ship",
-                            ray_retries=args.ray_retries)
+                            ray_retries=args.ray_retries, ray_store=args.ray_store)
         try:
             wait = args.lock_wait
             if wait is not None and (not math.isfinite(wait) or wait < 0):   # nan or inf: wait forever or never

@@ -81,7 +81,7 @@ class Engine:
             self.executor.deployment = Deployment(
                 code_root=app.root, packages=("pipeline", *app.packages), store_dir=app.store_dir,
                 versions=lambda: {d: v for s in app.stages for d, v in app.versions(s.name).items()},
-                ship_code=self.executor.ray_ship_code)
+                ship_code=self.executor.ray_ship_code, store_mode=self.executor.ray_store)
         self.lock_wait = lock_wait
         self._resolved: dict[str, Resolved] = {}
         self._data_paths: dict[str, dict[str, str]] = {}

@@ -97,7 +97,7 @@ class Scoped:
 class Executor:
     def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None,
                  release: str = "", recycle_mb: float = RECYCLE_MB, ray_ship_code: bool = True,
-                 ray_retries: int | None = None):
+                 ray_retries: int | None = None, ray_store: str = "auto"):
         if kind not in EXECUTORS:
             raise PipelineError(f"--executor: unknown executor '{kind}'; expected one of {', '.join(EXECUTORS)}")
         if workers is not None and workers < 1:
@@ -107,6 +107,9 @@ class Executor:
         self.ray_address = ray_address
         self.ray_ship_code = ray_ship_code
         self.ray_retries = RAY_RETRIES if ray_retries is None else ray_retries
+        if ray_store not in ("auto", "shared", "transfer"):
+            raise PipelineError(f"--ray-store: expected auto, shared or transfer, got {ray_store!r}")
+        self.ray_store = ray_store
         self.deployment = None     # pipeline.ray_cluster.Deployment: what cluster nodes must share (the engine sets it)
         self._ray = None
         self._pool = None

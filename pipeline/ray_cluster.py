@@ -8,7 +8,9 @@ On an existing cluster, before the first item:
   line: its results would carry keys they were not computed under.
 * the store: items read their inputs from, and write their outputs into, the artifact store by path
   (as Snakemake's cluster mode assumes a shared filesystem), so the same probe reads a token file the
-  driver wrote into the store; a node that does not see it is refused in one line.
+  driver wrote into the store. Where a node does not see it (`store_mode` "auto"), or always with
+  "transfer", the items' store files travel through Ray's object store instead (pipeline.ray_transfer);
+  with "shared" such a node is refused in one line. Which of the two a run uses is said in one line.
 Items lost with their worker or node are retried (`retries`, Ray's task retries for system failures);
 an item whose retries run out fails its stage in one line, and the engine publishes nothing for it.
 """
@@ -40,6 +42,7 @@ class Deployment:
     store_dir: Path                          # every node must see it at this path
     versions: Callable[[], dict[str, str]] = field(default=lambda: {})   # distributions entering keys
     ship_code: bool = True
+    store_mode: str = "auto"                 # pipeline.ray_transfer.MODES: how items reach the store
 
 
 def code_fingerprint(packages) -> str:
@@ -80,11 +83,14 @@ def probe(packages, distributions, token_path: str) -> dict:
             "token": token, "python": sys.version.split()[0]}
 
 
-def verdict(node: str, seen: dict, code: str, versions: dict[str, str], token: str, store: Path) -> str | None:
-    """The one-line refusal for a node whose probe differs from the driver, or None."""
-    if seen["token"] != token:
+def verdict(node: str, seen: dict, code: str, versions: dict[str, str], token: str, store: Path,
+            need_store: bool = True) -> str | None:
+    """The one-line refusal for a node whose probe differs from the driver, or None. `need_store`: a node
+    must see the store (else its items' files go through the object store)."""
+    if need_store and seen["token"] != token:
         return (f"ray: node {node} does not see the artifact store at {store} ({seen['token'][:80]}): items "
-                f"read and write it by path, so mount it at that same path on every node (a shared filesystem)")
+                f"read and write it by path, so mount it at that same path on every node (a shared filesystem), or "
+                f"let their files travel through Ray's object store (--ray-store auto or transfer)")
     bad = sorted(d for d, v in versions.items() if seen["versions"].get(d) != v)
     if bad:
         d = bad[0]
@@ -101,6 +107,8 @@ class RayCluster:
         self.address, self.workers, self.deployment, self.retries = address, workers, deployment, retries
         self.started = False
         self._remote = None
+        self.transfer = False      # items' store files go through Ray's object store (pipeline.ray_transfer)
+        self.shipped = None        # the last map's Shipment (its byte counts), with `transfer`
 
     def _ray(self):
         try:
@@ -149,7 +157,7 @@ class RayCluster:
             ray.init(address="local", num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": env_vars})
             self.started = True
-        self._remote = ray.remote(num_cpus=1, max_retries=self.retries)(_call)
+        self._remote = ray.remote(num_cpus=1, max_retries=self.retries)(_call_shipped if self.transfer else _call)
 
     def _check(self, dep: Deployment) -> None:
         """One probe per alive node; refuse the first node that differs, else say what was checked."""
@@ -170,7 +178,7 @@ class RayCluster:
             # be placed, and it runs no items either
             gone_errors = tuple(getattr(ray.exceptions, e) for e in ("TaskUnschedulableError", "NodeDiedError")
                                 if hasattr(ray.exceptions, e))
-            cpus, checked, gone = 0, 0, 0
+            cpus, checked, gone, blind = 0, 0, 0, []
             for n in nodes:
                 name = f"{n.get('NodeManagerAddress', '?')} ({n['NodeID'][:8]})"
                 try:
@@ -181,9 +189,11 @@ class RayCluster:
                 except Exception as exc:   # noqa: BLE001 - any failure to run the probe is the node's
                     raise PipelineError(f"ray: node {name} could not run the pipeline's probe "
                                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
-                why = verdict(name, seen, code, versions, token, dep.store_dir)
+                why = verdict(name, seen, code, versions, token, dep.store_dir, need_store=dep.store_mode == "shared")
                 if why:
                     raise PipelineError(why)
+                if seen["token"] != token:
+                    blind.append(name)
                 cpus += int(n.get("Resources", {}).get("CPU", 0))
                 checked += 1
         finally:
@@ -192,15 +202,28 @@ class RayCluster:
             raise PipelineError(f"--ray-address {self.address}: no live node could run the pipeline's probe")
         how = "shipped from this driver" if dep.ship_code else "installed on the cluster"
         left = f" ({gone} listed node(s) gone)" if gone else ""
+        self.transfer = dep.store_mode == "transfer" or bool(blind)
+        if not self.transfer:
+            store = f"all see the artifact store at {dep.store_dir} (shared filesystem)"
+        elif blind:
+            store = (f"{len(blind)} do not see the artifact store at {dep.store_dir} (first {blind[0]}): items' "
+                     f"store files travel through Ray's object store")
+        else:
+            store = "items' store files travel through Ray's object store (--ray-store transfer)"
         print(f"ray: {checked} node(s){left}, {cpus} CPU(s), same code ({how}, {code[:12]}) and {len(versions)} "
-              f"distribution versions; all see the artifact store at {dep.store_dir} (shared filesystem)",
-              file=sys.stderr)
+              f"distribution versions; {store}", file=sys.stderr)
 
     def map(self, fn, items: list, desc: str, progress, record) -> list:
         ray = self._ray()
         self.connect()
         fn_ref = ray.put(fn)
-        refs = [self._remote.remote(fn_ref, item) for item in items]
+        if self.transfer:
+            from pipeline.ray_transfer import Shipment
+
+            self.shipped = ship = Shipment(self.deployment.store_dir, ray.put)
+            refs = [self._remote.remote(fn_ref, item, ship.root, ship.prepare(item)) for item in items]
+        else:
+            refs = [self._remote.remote(fn_ref, item) for item in items]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list = [None] * len(items)
         pending = list(refs)
@@ -209,7 +232,11 @@ class RayCluster:
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
                     try:
-                        results[index[ref]] = record(ray.get(ref))
+                        out = ray.get(ref)
+                        if self.transfer:
+                            out, files = out
+                            ship.receive(files)
+                        results[index[ref]] = record(out)
                     except ray.exceptions.RayTaskError as exc:     # the item raised: as a local run would
                         raise exc.as_instanceof_cause() from None
                     except ray.exceptions.RayError as exc:         # lost with its worker or node, retries spent
@@ -232,3 +259,11 @@ class RayCluster:
 
 def _call(fn, item):   # Ray remote functions must be plain functions
     return fn(item)
+
+
+def _call_shipped(fn, item, store: str, packs):
+    import ray
+
+    from pipeline.ray_transfer import run_shipped
+
+    return run_shipped(fn, item, store, packs, ray.get)

@@ -154,6 +154,36 @@ class RayTestCluster:
             self._cli("start", "--address", self.address, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
                       "--resources", '{"second": 1}', env=self.env)
 
+    def start_blind(self, hidden: Path) -> bool:
+        """A third node (1 CPU, resource `blind`) that does not see the folder `hidden`: it runs in a mount
+        namespace of its own with an empty tmpfs over that folder, as a node without the shared filesystem
+        would. False where mount namespaces are not permitted (unprivileged containers)."""
+        hidden.mkdir(parents=True, exist_ok=True)
+        start = " ".join([self.ray, "start", "--address", self.address, "--node-ip-address", "127.0.0.1",
+                          "--num-cpus", "1", "--resources", "'{\"blind\": 1}'"])
+        proc = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c",
+                               f"mount -t tmpfs tmpfs {hidden} && {start}"],
+                              env=self.env, capture_output=True, text=True, timeout=240)
+        return proc.returncode == 0
+
+    def kill_node(self, resource: str) -> None:
+        """SIGKILL the raylet whose resources name `resource`, and its workers."""
+        import signal
+
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
+                except OSError:
+                    continue
+                if b"/raylet " in cmd and resource.encode() in cmd and str(self.base).encode() in cmd:
+                    children = subprocess.run(["pgrep", "-P", d.name], capture_output=True, text=True).stdout.split()
+                    for pid in [int(d.name), *map(int, children)]:
+                        try:
+                            os.kill(pid, signal.SIGKILL)
+                        except ProcessLookupError:
+                            pass
+
     def _cli(self, *args, env=None):
         proc = subprocess.run([self.ray, *args], env=env or os.environ, capture_output=True, text=True, timeout=240)
         if proc.returncode != 0:

@@ -15,8 +15,8 @@ from pipeline.hashing import sha256_text
 PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
-           "manifest.py", "params.py", "ray_cluster.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "dc6138baafcb419e76079fb08ace07f5e9e49439d0b3be144c77d6f7e8edf621")
+           "manifest.py", "params.py", "ray_cluster.py", "ray_transfer.py", "stage.py", "statcache.py", "store.py")
+PINNED = (4, "58a5245cb57c091959ed254df4d540e8c78d05d641141e09401bc9f681aa1bb3")
 
 
 def shaping_hash() -> str:

@@ -88,9 +88,86 @@ def by_value():
     ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
 
 
-def deployment(store: Path, ship: bool, code_root: Path = ROOT) -> Deployment:
+def deployment(store: Path, ship: bool, code_root: Path = ROOT, store_mode: str = "auto") -> Deployment:
     return Deployment(code_root=code_root, packages=("pipeline",), store_dir=store, ship_code=ship,
-                      versions=lambda: {"numpy": __import__("numpy").__version__})
+                      versions=lambda: {"numpy": __import__("numpy").__version__}, store_mode=store_mode)
+
+
+def read_and_write(item):
+    """Reads an input file of the store, writes an output file into the stage's folder; says on which node
+    and under which path it ran."""
+    import ray
+
+    text = Path(item["input"]).read_text()
+    time.sleep(item["sleep"])
+    Path(item["out"], f"{item['x']}.txt").write_text(f"{text}:{item['x'] ** 2}")
+    return {"x": item["x"], "node": ray.get_runtime_context().get_node_id(), "out": item["out"],
+            "ran_under_store": item["input"].startswith(item["store"].removeprefix("@"))}
+
+
+def store_items(store: Path, n: int, sleep: float = 0.0) -> list[dict]:
+    (store / "encode").mkdir(parents=True, exist_ok=True)
+    (store / "encode" / "table.txt").write_text("rows")
+    (store / "evaluate" / ".tmp").mkdir(parents=True, exist_ok=True)
+    return [{"x": x, "sleep": sleep, "store": f"@{store}", "input": str(store / "encode" / "table.txt"),
+             "out": str(store / "evaluate" / ".tmp")} for x in range(n)]
+
+
+@pytest.mark.slow
+def test_items_files_travel_through_the_object_store_and_land_in_the_store(ray_cluster, by_value, tmp_path, capsys):
+    """--ray-store transfer: every item runs on a private copy of the store paths it names (never the
+    store itself), and what it wrote arrives at its path in the store."""
+    ray_cluster.ensure_second()
+    store = tmp_path / "store"
+    items = store_items(store, 4)
+    ex = Executor("ray", ray_address=ray_cluster.address)
+    ex.deployment = deployment(store, ship=True, store_mode="transfer")
+    try:
+        out = ex.map(read_and_write, items)
+    finally:
+        ex.close()
+    assert [r["x"] for r in out] == [0, 1, 2, 3] and all(r["out"] == str(store / "evaluate" / ".tmp") for r in out)
+    assert not any(r["ran_under_store"] for r in out)
+    assert sorted(p.name for p in (store / "evaluate" / ".tmp").iterdir()) == ["0.txt", "1.txt", "2.txt", "3.txt"]
+    assert (store / "evaluate" / ".tmp" / "3.txt").read_text() == "rows:9"
+    assert "items' store files travel through Ray's object store (--ray-store transfer)" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_node_that_does_not_see_the_store_gets_its_files_through_the_object_store(ray_cluster, by_value, tmp_path,
+                                                                                 capsys):
+    """A third node whose view of the store's folder is an empty tmpfs: `auto` says so in one line and
+    ships the items' files, `shared` refuses that node in one line."""
+    ray_cluster.ensure_second()
+    hidden = ray_cluster.base / "shared"
+    if not ray_cluster.start_blind(hidden):
+        pytest.skip("mount namespaces are not permitted here (unshare --mount)")
+    try:
+        store = hidden / "store"
+        ex = Executor("ray", ray_address=ray_cluster.address)
+        ex.deployment = deployment(store, ship=True, store_mode="shared")
+        try:
+            with pytest.raises(PipelineError, match=r"^ray: node [0-9.]+ \([0-9a-f]{8}\) does not see the artifact "
+                                                    r"store at .*--ray-store auto or transfer"):
+                ex.map(read_and_write, store_items(store, 2))
+        finally:
+            ex.close()
+        items = store_items(store, 9, sleep=2.0)
+        ex = Executor("ray", ray_address=ray_cluster.address)
+        ex.deployment = deployment(store, ship=True)
+        try:
+            out = ex.map(read_and_write, items)
+        finally:
+            ex.close()
+        err = capsys.readouterr().err
+        assert re.search(r"ray: 3 node\(s\).*1 do not see the artifact store at .*: items' store files travel "
+                         r"through Ray's object store", err), err[-2000:]
+        assert sorted(p.name for p in (store / "evaluate" / ".tmp").iterdir()) == [f"{x}.txt" for x in range(9)]
+        assert [(store / "evaluate" / ".tmp" / f"{x}.txt").read_text() for x in range(9)] == \
+            [f"rows:{x * x}" for x in range(9)]
+        assert len({r["node"] for r in out}) == 3   # the blind node ran items too
+    finally:
+        ray_cluster.kill_node("blind")
 
 
 @pytest.mark.slow
