@@ -132,12 +132,13 @@ def run(ctx):
         rt_cache_dir=rt_cache_memory(ctx, info, tasks) if "rt_cache_dir" in need else None,
         sp_vla_calibration=sp_vla_calibration(ctx, info, tasks, records) if "sp_vla_calibration" in need else None)
     items, tasks_of, inits_of = evaluation_items(spec, info, records, resources)
-    results = ctx.map(evaluate_episode, items, desc="episodes", group=by_task)
-    rows = [r["row"] for r in results]
-    for r in results:
-        if "mcap" in r:
+    results: list = [None] * len(items)
+    for i, r in ctx.imap_unordered(evaluate_episode, items, desc="episodes", group=by_task):
+        if "mcap" in r:   # a sampled episode's recording: written on arrival, not held with the rest
             row = r["row"]
-            ctx.output(f"recordings/{row['condition']}/{row['init_id'].replace('/', '_')}.mcap").write_bytes(r["mcap"])
+            ctx.output(f"recordings/{row['condition']}/{row['init_id'].replace('/', '_')}.mcap").write_bytes(r.pop("mcap"))
+        results[i] = r
+    rows = [r["row"] for r in results]
     summary, compare, latency = summarize(rows), all_comparisons(rows), latency_table(rows)
     longer = longer_chunk_table(rows) if any(r["family"] == "longer_chunk" for r in rows) else []
     EPISODES.write(ctx.output("episodes.csv"), rows, extra=EPISODES_EXTRA)

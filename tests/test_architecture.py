@@ -176,3 +176,17 @@ def test_no_module_imports_from_more_than_five_sibling_subpackages():
 def test_ulap_top_level_holds_only_subpackages():
     loose = sorted(p.name for p in (ROOT / "ulap").glob("*.py") if p.name != "__init__.py")
     assert not loose, f"modules at ulap/ top level: {loose}"
+
+
+def test_the_evaluate_stage_hands_the_library_values_never_its_own_functions():
+    """Evaluate flows one way: stages/evaluate.py resolves what the workers need before fan-out and passes
+    values; no lambda and none of its own functions goes to a call as an argument (the library would call
+    back into the stage)."""
+    tree = ast.parse((ROOT / "stages" / "evaluate.py").read_text())
+    own = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    callbacks = []
+    for call in (n for n in ast.walk(tree) if isinstance(n, ast.Call)):
+        for arg in [*call.args, *(k.value for k in call.keywords)]:
+            if isinstance(arg, ast.Lambda) or (isinstance(arg, ast.Name) and arg.id in own):
+                callbacks.append(f"line {arg.lineno}: {ast.unparse(arg)[:60]}")
+    assert not callbacks, callbacks

@@ -11,6 +11,7 @@ action layout reaches the local path (bounds, gripper dims) and the controllers 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any, Callable
 
 from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.baselines.conditions import baseline_conditions, load_memory, needs_calibration
@@ -103,9 +104,9 @@ class EvalItem:
             raise ValueError(f"evaluate item: {exc}") from None
 
 
-def _resources(item: EvalItem):
+def _named(item: EvalItem):
     """Named per-process resources for controller factories (RT-Cache's memory and frame encoder, the
-    SP-VLA variants' frozen calibration)."""
+    SP-VLA variants' frozen calibration, ACT's policy)."""
     def resource(name: str):
         if name == "sp_vla_calibration":
             return item.sp_vla_calibration
@@ -121,6 +122,29 @@ def _resources(item: EvalItem):
     return resource
 
 
+@dataclass(frozen=True)
+class EpisodeResources:
+    """What one evaluate episode runs on, built in one place from the item's values (each taken from this
+    process's bounded caches, ulap/jobs/cache.py): the simulator, the local predictor (none for VLA-only and
+    the baselines), the embedding-risk bank (the credit scheduler only), the VLA, and the baselines' named
+    resources (built when a controller asks)."""
+    env: Any
+    local: LocalPredictor | None
+    risk: EmbeddingRisk | None
+    vla: Any
+    named: Callable[[str], Any]
+
+    @classmethod
+    def build(cls, item: EvalItem, benchmark: str) -> "EpisodeResources":
+        cond, rec = item.condition, item.init
+        env = env_for(benchmark, rec["task"], item.camera_size, item.disturbances)
+        local = (local_predictor(item.train_dir, cond.members, item.backend, item.threads, env.action)
+                 if cond.members else None)
+        risk = risk_model(item.train_dir) if cond.kind == "credit" else None
+        vla = build_policy(item.policy, max(cond.exec_horizon, item.chunk_length), env)
+        return cls(env, local, risk, vla, _named(item))
+
+
 def evaluate_episode(item: EvalItem | dict) -> dict:
     """One episode at evaluate.threads torch threads, the process's thread count restored after."""
     item = EvalItem.coerce(item)
@@ -134,18 +158,15 @@ def _evaluate_episode(item: EvalItem) -> dict:
     bench = item.benchmark or record_benchmark(rec)
     if bench != record_benchmark(rec):
         raise ValueError(f"initial state {rec['id']}: a {record_benchmark(rec)} record in a {bench} evaluate item")
-    env = env_for(bench, rec["task"], item.camera_size, item.disturbances)
+    r = EpisodeResources.build(item, bench)
+    env, vla = r.env, r.vla
     max_steps = task_info(env)[2]
-    local = (local_predictor(item.train_dir, cond.members, item.backend, item.threads, env.action)
-             if cond.members else None)
-    risk = risk_model(item.train_dir) if cond.kind == "credit" else None
-    vla = build_policy(item.policy, max(cond.exec_horizon, item.chunk_length), env)
     factory = controller_factory(cond.family)
     retries = 0
     while True:
         reset_to_record(env, rec)   # the backend's state vector must reproduce the record bit for bit
-        ctrl = factory.build(EpisodeSetup(cond, vla, rec["task"], int(rec["seed"]), item.task_index, local, risk,
-                                          _resources(item), env.action))
+        ctrl = factory.build(EpisodeSetup(cond, vla, rec["task"], int(rec["seed"]), item.task_index, r.local, r.risk,
+                                          r.named, env.action))
         try:
             res = run_episode(env, ctrl, max_steps=max_steps,
                               exec_horizon=None if factory.whole_chunk else cond.exec_horizon,
