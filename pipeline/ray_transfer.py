@@ -8,7 +8,8 @@ unpacks them under a temporary root that mirrors the store (each pack is unpacke
 process and hard-linked into the item's root), rewrites the store's prefix in the item to that root,
 runs the item, and sends back its result (the prefix written back) with every file that is new or
 changed under the root. The driver writes those files at their paths in the store, so the stage's
-outputs land where a local worker would have written them.
+outputs land where a local worker would have written them. A worker's folders carry its pid; the first
+item a worker runs removes those of workers that are gone (Ray kills workers without exit hooks).
 
 Paths outside the store (the code, data files named by absolute path) are not shipped: those must
 exist on every node.
@@ -19,6 +20,7 @@ import atexit
 import dataclasses
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path, PurePath
@@ -128,6 +130,8 @@ class Shipment:
 
 
 _UNPACKED: dict[str, Path] = {}   # pack digest -> its unpacked copy in this worker process
+_SWEPT: list[bool] = []
+_OWNED = re.compile(r"^ulap-(?:ship|item)-(\d+)-")   # this module's temporary folders, by owner pid
 
 
 @atexit.register
@@ -136,9 +140,34 @@ def _remove_unpacked() -> None:
         shutil.rmtree(where, ignore_errors=True)
 
 
+def sweep_dead(tmp: str | None = None) -> list[Path]:
+    """Remove the temporary folders of workers that are gone (a worker Ray kills runs no exit hook);
+    returns what was removed. A folder whose owner is alive, or belongs to another user, stays."""
+    removed = []
+    root = Path(tmp or tempfile.gettempdir())
+    for p in root.glob("ulap-*-*"):
+        m = _OWNED.match(p.name)
+        if not m or not p.is_dir() or int(m.group(1)) == os.getpid():
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+        except ProcessLookupError:
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+        except PermissionError:   # alive, another user's
+            pass
+    return removed
+
+
+def _sweep_once() -> None:
+    if not _SWEPT:
+        _SWEPT.append(True)
+        sweep_dead()
+
+
 def _unpacked(dig: str, ref, get: Callable[[Any], dict[str, bytes]]) -> Path:
     if dig not in _UNPACKED or not _UNPACKED[dig].is_dir():
-        where = Path(tempfile.mkdtemp(prefix=f"ulap-ship-{dig[:12]}-"))
+        where = Path(tempfile.mkdtemp(prefix=f"ulap-ship-{os.getpid()}-{dig[:12]}-"))
         for rel, data in get(ref).items():
             (where / rel).parent.mkdir(parents=True, exist_ok=True)
             (where / rel).write_bytes(data)
@@ -154,7 +183,8 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
 def run_shipped(fn, item, store: str, packs: list[tuple], get: Callable[[Any], dict[str, bytes]]):
     """On a node: `fn(item)` against a private copy of the store paths it names; returns (result, {path
     relative to the store: bytes} of the files the item created or changed)."""
-    root = Path(tempfile.mkdtemp(prefix="ulap-item-"))
+    _sweep_once()
+    root = Path(tempfile.mkdtemp(prefix=f"ulap-item-{os.getpid()}-"))
     linked: dict[str, str] = {}   # file relative to the root -> the pack it is linked from
     try:
         for rel, kind, dig, ref in packs:

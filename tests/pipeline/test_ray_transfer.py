@@ -108,3 +108,22 @@ def test_a_returned_path_outside_the_store_is_refused(tmp_path):
     ship = Shipment(tmp_path / "store", lambda v: v)
     with pytest.raises(ValueError, match="outside the artifact store"):
         ship.receive({"../escape.txt": b"x"})
+
+
+def test_folders_of_gone_workers_are_swept_and_live_ones_kept(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from pipeline.ray_transfer import sweep_dead
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    for name in (f"ulap-ship-{gone}-abc-x1", f"ulap-item-{gone}-y2", f"ulap-ship-{os.getpid()}-abc-z3",
+                 f"ulap-item-{os.getppid()}-w4", "ulap-encoder-q5"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "f").write_text("x")
+    removed = sweep_dead(str(tmp_path))
+    assert sorted(p.name for p in removed) == [f"ulap-item-{gone}-y2", f"ulap-ship-{gone}-abc-x1"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [f"ulap-ship-{os.getpid()}-abc-z3", f"ulap-item-{os.getppid()}-w4", "ulap-encoder-q5"])
