@@ -151,19 +151,20 @@ class Executor:
         self._peaks[pid] = max(self._peaks.get(pid, 0.0), peak)
         return out
 
-    def map(self, fn, items: list, desc: str = "items", fresh: bool = False) -> list:
+    def map(self, fn, items: list, desc: str = "items", fresh: bool = False, retire: bool = False) -> list:
         """`fn` over `items`, results in item order. `fresh`: these items need none of what ran before them
         (a stage's demonstrations, then their features; training after encoding) and run in fresh workers
         (in process, with --workers 1, after the process released its resources)."""
         out: list = [None] * len(items)
-        for i, result in self.imap_unordered(fn, items, desc, fresh=fresh):
+        for i, result in self.imap_unordered(fn, items, desc, fresh=fresh, retire=retire):
             out[i] = result
         return out
 
-    def imap_unordered(self, fn, items: list, desc: str = "items", fresh: bool = False):
+    def imap_unordered(self, fn, items: list, desc: str = "items", fresh: bool = False, retire: bool = False):
         """(item index, result) pairs as the items finish, every item submitted at once (no worker waits on
         a slow one): a caller that writes each result and drops it holds the finished ones it has not
-        read yet, never all of them (on Ray: all of them, then one at a time)."""
+        read yet, never all of them (on Ray: all of them, then one at a time). `retire`: the local worker
+        pool that ran the items is closed after the last result (Ray's workers are Ray's to manage)."""
         items = list(items)
         progress = Progress(desc, len(items))
         if not items:
@@ -182,7 +183,13 @@ class Executor:
             # it leaves behind (allocator pages, libraries) goes when that worker is recycled, while the
             # calling process lives for the whole run
             self._shed_idle_workers()
-        return self._imap_processes(call, items, progress)
+        results = self._imap_processes(call, items, progress)
+        return self._retiring(results) if retire else results
+
+    def _retiring(self, results):
+        yield from results
+        self._close_pool()
+        self.recycled += 1
 
     def _fresh_scope(self):
         """A new scope within the current one, run by fresh worker processes: nothing an earlier map or

@@ -203,7 +203,7 @@ class Context:
     params: Any                     # pipeline.params.ParamView: declared keys only, read-only
     manifest: Any                   # ManifestGuard
     inputs: dict[str, InputArtifact]
-    mapper: Callable                # (fn, items, desc[, fresh=True]) -> list
+    mapper: Callable                # (fn, items, desc[, fresh=True][, retire=True]) -> list
     key: str = ""
     root: Path = Path(".")           # project root: data files named in params are relative to it
     resolve: Callable | None = None  # App.data_path: a relative data file under the project, else the code's
@@ -214,7 +214,7 @@ class Context:
     variant_overrides: dict[str, dict] = field(default_factory=dict)  # gathering stages: {variant: {dotted: value}}
     gathered: tuple[str, ...] = ()   # Stage.deps_all_variants
     declared: tuple[str, ...] = ()   # Stage.outputs + optional_outputs (empty: undeclared, anything goes)
-    streamer: Callable | None = None  # (fn, items, desc[, fresh=True]) -> (index, result) as they finish; None: mapper's
+    streamer: Callable | None = None  # (fn, items, desc[, fresh=True][, retire=True]) -> (index, result) as they finish; None: mapper's
 
     def data_path(self, rel) -> Path:
         """The file a parameter names: absolute as given, else under the project root, falling back to the
@@ -255,18 +255,22 @@ class Context:
                                 f"deps_all_variants")
         return {k.partition(":")[2]: a for k, a in self.inputs.items() if k == dep or k.startswith(dep + ":")}
 
-    def map(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False) -> list:
+    def map(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False,
+            retire: bool = False) -> list:
         """Fan out `fn` over plain-data items on the run's executor; results in item order. `group(item)`:
         items with equal groups are handed out one after another (stable), so a worker that holds one
         group's resources at a time (e.g. one simulator per task) builds each once, not once per item.
-        `fresh`: the items need nothing that ran before them; they run in fresh worker processes."""
+        `fresh`: the items need nothing that ran before them; they run in fresh worker processes.
+        `retire`: what the items load is wanted by nothing after them (a JavaScript engine); the worker
+        processes that ran them are closed once they are done."""
         items = list(items)
         out: list = [None] * len(items)
-        for i, result in self.imap_unordered(fn, items, desc, group=group, fresh=fresh):
+        for i, result in self.imap_unordered(fn, items, desc, group=group, fresh=fresh, retire=retire):
             out[i] = result
         return out
 
-    def imap_unordered(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False):
+    def imap_unordered(self, fn, items: list, desc: str = "items", group=None, fresh: bool = False,
+                       retire: bool = False):
         """`map`'s results as (item index, result) pairs in the order the items finish: a stage that writes
         each result's file and keeps only its small row holds a few results at a time (an episode's
         frames, its features), not all, and puts the rows in item order itself."""
@@ -274,7 +278,7 @@ class Context:
         order = list(range(len(items)))
         if group is not None:
             order.sort(key=lambda i: group(items[i]))
-        kwargs = {"fresh": True} if fresh else {}
+        kwargs = {**({"fresh": True} if fresh else {}), **({"retire": True} if retire else {})}
         if self.streamer is None:
             results = enumerate(self.mapper(fn, [items[i] for i in order], f"{self.stage}: {desc}", **kwargs))
         else:

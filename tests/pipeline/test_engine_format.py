@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "ray_transfer.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, "39f92ce9bb274ed58601accfa9e0a4ee6bd847dd40e6339b14293476852d4535")
+PINNED = (4, "71cbcd29f28212f488562f40cc3a5eb2347eb42eae765867cf022ed2ad9084bc")
 
 
 def shaping_hash() -> str:

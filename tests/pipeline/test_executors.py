@@ -221,3 +221,16 @@ def test_a_fresh_map_runs_in_fresh_workers():
     finally:
         ex.close()
     assert ex.recycled == 1 and warm and fresh and not fresh & warm and after <= fresh
+
+
+def test_a_retiring_map_closes_its_workers_after_the_last_result():
+    ex = Executor("local", 2, release=f"{__name__}:release_held")
+    try:
+        ex.begin("stage")
+        warm = {p for _, p in ex.map(pid_of, list(range(4)))}
+        retired = {p for _, p in ex.map(pid_of, list(range(4)), retire=True)}
+        assert ex._pool is None and ex.recycled == 1
+        after = {p for _, p in ex.map(pid_of, list(range(4)))}   # the next map starts new workers
+    finally:
+        ex.close()
+    assert retired <= warm and after and not after & warm

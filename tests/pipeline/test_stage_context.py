@@ -64,7 +64,8 @@ def test_imap_unordered_names_each_result_by_its_item_and_passes_fresh_on(tmp_pa
     pairs = list(ctx.imap_unordered(lambda it: it["i"], items, group=lambda it: it["task"]))
     assert sorted(pairs) == [(i, i) for i in range(8)] and pairs != sorted(pairs)
     assert ctx.map(lambda it: it["i"] * 10, items, group=lambda it: it["task"], fresh=True) == [i * 10 for i in range(8)]
-    assert calls == [{}, {"fresh": True}]
+    assert ctx.map(lambda it: it["i"], items[:2], retire=True) == [0, 1]
+    assert calls == [{}, {"fresh": True}, {"retire": True}]
     # without a streamer, the mapper's list is handed out in item order
     plain = Context(stage="s", out=tmp_path, params={}, manifest=None, inputs={}, key="k", root=tmp_path,
                     mapper=lambda fn, items, desc: [fn(it) for it in items])

@@ -3,6 +3,8 @@ process, its task, action layout and episode metadata, and the initial-state rec
 (ulap/sim: robosuite's SimEnv without disturbances, every other case the backend's BenchmarkEnv)."""
 from __future__ import annotations
 
+import mujoco
+
 from ulap.jobs.cache import cached
 from ulap.sim.benchmark import DEFAULT_PLACEMENT, BenchmarkEnv
 from ulap.sim.disturbances import Disturbances
@@ -11,15 +13,27 @@ from ulap.sim.registry import get_benchmark, make_env
 from ulap.sim.robosuite_env import SimEnv
 
 __all__ = ["DEFAULT_PLACEMENT", "ROBOSUITE", "action_dim", "action_layout", "benchmark_metadata", "disturbances_of",
-           "env_for", "initial_states_job", "make_record", "record_benchmark", "reset_to_record", "task_info"]
+           "env_for", "initial_states_job", "make_record", "no_asset_cache", "record_benchmark", "reset_to_record", "task_info"]
 
 ROBOSUITE = "robosuite"
+
+
+def no_asset_cache() -> None:
+    """Switch off MuJoCo's process-wide asset cache: the compiler keeps every decoded mesh and texture it
+    loaded (up to 512 MiB; a robosuite scene's ~93 MB, MetaWorld's ~38) for the process's life, while a
+    worker holds one simulator at a time. Compiling without it gives the same model; a robosuite scene
+    then compiles in ~2.4 s instead of ~1.3 s (measured here)."""
+    cache = mujoco.mj_getCache()
+    if mujoco.mj_getCacheCapacity(cache):
+        mujoco.mj_setCacheCapacity(cache, 0)
+        mujoco.mj_clearCache(cache)
 
 
 def initial_states_job(item: dict) -> list[dict]:
     """The initial-state records of one task's set (item: benchmark, task, set, count, seed, placement),
     states as float lists: the audit draws them in workers, so the long-lived main process never builds
     a simulator."""
+    no_asset_cache()
     records = make_initial_states(item["benchmark"], item["task"], item["set"], item["count"], item["seed"],
                                   item["placement"])
     for r in records:
@@ -40,6 +54,7 @@ def env_for(benchmark: str, task: str, camera_size: int, disturbances=None) -> S
     anything else is ulap.sim.registry.make_env."""
     dist = disturbances_of(disturbances)
     key = (benchmark, task, int(camera_size), dist)   # Disturbances is a frozen (hashable) dataclass
+    no_asset_cache()
     if benchmark == ROBOSUITE and dist is None:
         return cached("env", key, lambda: SimEnv(task, camera_size=camera_size))
     return cached("env", key, lambda: make_env(benchmark, task, int(camera_size), disturbances=dist))

@@ -141,6 +141,9 @@ def _session(path: Path, threads: int, device: str = "cpu"):
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
+    # no CPU memory arena: the arena keeps every activation buffer it ever grew for the session's life
+    # (~30 MB per session here); without it the same run costs the same time (measured, 2-member ULAP)
+    opts.enable_cpu_mem_arena = False
     return ort.InferenceSession(str(path), sess_options=opts, providers=onnx_providers(device))
 
 
