@@ -150,7 +150,7 @@ class RayTestCluster:
 
     def ensure_second(self) -> None:
         """Start the second node unless it is running."""
-        if self.second_raylet() is None:
+        if self.raylet("second") is None:
             self._cli("start", "--address", self.address, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
                       "--resources", '{"second": 1}', env=self.env)
 
@@ -166,46 +166,12 @@ class RayTestCluster:
                               env=self.env, capture_output=True, text=True, timeout=240)
         return proc.returncode == 0
 
-    def kill_node(self, resource: str) -> None:
-        """SIGKILL the raylet whose resources name `resource`, and its workers."""
+    def kill_node(self, resource: str) -> bool:
+        """SIGKILL the raylet whose resources name `resource`, and every process under it (its workers);
+        False when no such raylet runs."""
         import signal
 
-        for d in Path("/proc").iterdir():
-            if d.name.isdigit():
-                try:
-                    cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
-                except OSError:
-                    continue
-                if b"/raylet " in cmd and resource.encode() in cmd and str(self.base).encode() in cmd:
-                    children = subprocess.run(["pgrep", "-P", d.name], capture_output=True, text=True).stdout.split()
-                    for pid in [int(d.name), *map(int, children)]:
-                        try:
-                            os.kill(pid, signal.SIGKILL)
-                        except ProcessLookupError:
-                            pass
-
-    def _cli(self, *args, env=None):
-        proc = subprocess.run([self.ray, *args], env=env or os.environ, capture_output=True, text=True, timeout=240)
-        if proc.returncode != 0:
-            raise AssertionError(f"ray {' '.join(args[:2])} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
-
-    def second_raylet(self) -> int | None:
-        """The pid of the second node's raylet (the one whose resources name `second`)."""
-        for d in Path("/proc").iterdir():
-            if d.name.isdigit():
-                try:
-                    cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
-                except OSError:
-                    continue
-                if b"/raylet " in cmd and b"second" in cmd and str(self.base).encode() in cmd:
-                    return int(d.name)
-        return None
-
-    def kill_second_node(self) -> bool:
-        """SIGKILL the second node's raylet and every process under it (its workers)."""
-        import signal
-
-        raylet = self.second_raylet()
+        raylet = self.raylet(resource)
         if raylet is None:
             return False
         children = subprocess.run(["pgrep", "-P", str(raylet)], capture_output=True, text=True).stdout.split()
@@ -215,6 +181,23 @@ class RayTestCluster:
             except ProcessLookupError:
                 pass
         return True
+
+    def _cli(self, *args, env=None):
+        proc = subprocess.run([self.ray, *args], env=env or os.environ, capture_output=True, text=True, timeout=240)
+        if proc.returncode != 0:
+            raise AssertionError(f"ray {' '.join(args[:2])} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+
+    def raylet(self, resource: str) -> int | None:
+        """The pid of this cluster's raylet whose resources name `resource` (the second node's: "second")."""
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
+                except OSError:
+                    continue
+                if b"/raylet " in cmd and resource.encode() in cmd and str(self.base).encode() in cmd:
+                    return int(d.name)
+        return None
 
     def stop(self):
         subprocess.run([self.ray, "stop", "--force"], capture_output=True, timeout=120)

@@ -69,7 +69,7 @@ def kill_when_busy(cluster, marks: Path, done: list) -> threading.Thread:
             if ray.is_initialized():
                 second = [n["NodeID"] for n in ray.nodes() if n.get("Alive") and "second" in n.get("Resources", {})]
                 if second and any(p.suffix == "." + second[0] for p in marks.glob("*.*")):
-                    done.append(cluster.kill_second_node())
+                    done.append(cluster.kill_node("second"))
                     return
             time.sleep(0.2)
         done.append(False)
@@ -227,7 +227,7 @@ def test_items_lost_with_a_killed_node_are_retried_and_results_unchanged(ray_clu
         assert ex.map(square_slowly, items) == [x * x for x in range(6)]
     finally:
         ex.close()
-    assert killed == [True] and ray_cluster.second_raylet() is None
+    assert killed == [True] and ray_cluster.raylet("second") is None
 
 
 @pytest.mark.slow

@@ -80,7 +80,7 @@ def test_smoke_on_a_two_node_ray_cluster_survives_a_killed_node(ray_cluster, tmp
     for line in proc.stderr:
         lines.append(line)
         if not killed and line.startswith("[evaluate: episodes]"):
-            killed = ray_cluster.kill_second_node()
+            killed = ray_cluster.kill_node("second")
     rc = proc.wait(timeout=2400)
     err = "".join(lines)
     assert killed, err[-3000:]

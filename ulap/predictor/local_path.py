@@ -132,7 +132,7 @@ def export_folder(directory):
         yield Path(tmp)
 
 
-def _session(path: Path, threads: int, device: str = "cpu"):
+def _session(path: Path, threads: int, device: str = "cpu", arena: bool = True):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -141,9 +141,10 @@ def _session(path: Path, threads: int, device: str = "cpu"):
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
-    # no CPU memory arena: the arena keeps every activation buffer it ever grew for the session's life
-    # (~30 MB per session here); without it the same run costs the same time (measured, 2-member ULAP)
-    opts.enable_cpu_mem_arena = False
+    # arena: ONNX Runtime's CPU arena keeps every activation buffer it grew for the session's life. The
+    # local path (one observation) runs as fast without it and holds ~30 MB less per session (measured,
+    # 2-member ULAP); the encoder's fixed batch of 8 views was slower without it (encode stage +37 %)
+    opts.enable_cpu_mem_arena = arena
     return ort.InferenceSession(str(path), sess_options=opts, providers=onnx_providers(device))
 
 
@@ -224,7 +225,7 @@ class LocalPredictor:
             with export_folder(onnx_dir) as folder:
                 paths = export_onnx(encoder, self.ensemble, folder, int8=backend == "onnx-int8", members=members)
                 self.session = _session(paths["local_int8" if backend == "onnx-int8" else "local"], self.threads,
-                                        resolved)
+                                        resolved, arena=False)
 
     def _pixels(self, images) -> np.ndarray:
         arr = check_images(images, "images")

@@ -5,8 +5,9 @@ glibc serves blocks above its mmap threshold (at most 32 MiB) with fresh mmaps, 
 faults in and zeroes those pages again: measured here on the default ULAP member (batch 96, one
 thread), ~150,000 minor page faults and 0.4 s of system time per 2.0 s step. Inside `steady_heap()`
 every block comes from the heap and freed memory stays there for the next step (1.5 s per step,
-no faults after warmup; the numerics are untouched). On exit the heap is trimmed and large blocks
-go back to mmap, so the memory is returned once training ends.
+no faults after warmup; the numerics are untouched). On entry the heap is trimmed, so the pages that
+building the examples freed are not carried under the training's blocks; on exit it is trimmed again
+and large blocks go back to mmap, so the memory is returned once training ends.
 """
 from __future__ import annotations
 
@@ -28,6 +29,16 @@ def _libc():
         return None
 
 
+def release_free() -> None:
+    """Give the heap's free pages back to the system now (glibc `malloc_trim`, which also releases free
+    pages inside the heap). Between a training pass and a validation pass, whose blocks differ in size,
+    freed pages would otherwise stay resident and the two passes' leftovers add up over the epochs; the
+    next step faults its pages in once again."""
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
+
+
 @contextmanager
 def steady_heap():
     """Keep freed blocks in the heap for the duration (see the module docstring)."""
@@ -35,6 +46,7 @@ def steady_heap():
     if libc is None:
         yield
         return
+    libc.malloc_trim(0)   # what came before (loading the examples: ~120-175 MB freed) does not stay resident
     libc.mallopt(M_MMAP_MAX, 0)
     libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
     try:

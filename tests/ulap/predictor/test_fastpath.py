@@ -110,13 +110,13 @@ def test_onnx_graphs_without_a_folder_leave_no_file_behind(tmp_path, monkeypatch
     assert enc.encode(images[:1]).shape == (1, 192, 7, 7)
 
 
-def test_onnx_sessions_keep_no_memory_arena(encoder, members):
-    """The sessions run without ONNX Runtime's CPU arena, which keeps every buffer it grew for the
-    session's life (a worker holds several sessions)."""
+def test_the_local_path_keeps_no_memory_arena_and_the_encoder_does(encoder, members):
+    """The local path's session runs without ONNX Runtime's CPU arena, which keeps every buffer it grew for
+    the session's life (a worker holds two); the bulk encoder's fixed batch keeps it (faster)."""
     lp = LocalPredictor(encoder, members, backend="onnx", threads=1)
     enc = OnnxEncoder(encoder, None, threads=1, batch=2)
-    for session in (lp.session, enc.session):
-        assert session.get_session_options().enable_cpu_mem_arena is False
+    assert lp.session.get_session_options().enable_cpu_mem_arena is False
+    assert enc.session.get_session_options().enable_cpu_mem_arena is True
 
 
 def test_fastpath_input_errors(encoder, members):

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="gl
 PROBE = textwrap.dedent("""
     import json, resource, numpy as np, torch
     from pipeline.memory import rss_mb
-    from ulap.training.heap import steady_heap
+    from ulap.training.heap import release_free, steady_heap
     torch.set_num_threads(1)
 
     def step_faults(steps=3):
@@ -36,11 +36,20 @@ PROBE = textwrap.dedent("""
     out = {"outside": step_faults()}
     with steady_heap():
         out["inside"] = step_faults()
+    junk = [np.ones(12_000) for _ in range(3_000)]   # ~290 MB of heap blocks, then one that pins the top
+    pin = np.ones(12_000)
+    del junk
+    before_entry = rss_mb()
+    with steady_heap():
+        out["entry_released_mb"] = before_entry - rss_mb()
+    del pin
     base = rss_mb()
     with steady_heap():
         big = np.ones((64 << 20) // 8)
         del big
         out["held_mb"] = rss_mb() - base
+        release_free()
+        out["released_mb"] = rss_mb() - base
     out["after_exit_mb"] = rss_mb() - base
     print(json.dumps(out))
 """)
@@ -61,6 +70,14 @@ def test_steps_fault_far_less_inside(probe):
 def test_memory_is_held_inside_and_returned_on_exit(probe):
     assert probe["held_mb"] > 40                     # freed, kept for the next step
     assert probe["after_exit_mb"] < 20               # trimmed on exit
+
+
+def test_entry_gives_back_what_was_freed_before(probe):
+    assert probe["entry_released_mb"] > 200          # building the examples' freed blocks
+
+
+def test_release_free_gives_the_held_pages_back_inside(probe):
+    assert probe["released_mb"] < 20                 # between a training and a validation pass
 
 
 def test_training_is_bitwise_the_same_inside():
