@@ -174,7 +174,7 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
                 step += steps_per_epoch
                 train_loss = loss_sum / max(seen, 1)
                 train_seconds = time.perf_counter() - t0
-                release_free()   # the pass's freed blocks (heap.py): the peak stays one pass's, not the epochs'
+                release_free()   # freed pages back between passes whose blocks differ in size (heap.py)
                 if len(val_rows):
                     val_loss, macro, _ = evaluate(model, examples, val_rows, val, tc.beta, tc.eval_batch, device)
                     release_free()
