@@ -9,6 +9,7 @@ import argparse
 import difflib
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -30,6 +31,9 @@ def build_parser(app: App) -> argparse.ArgumentParser:
     r.add_argument("--only", action="store_true", help="refuse to run upstream stages")
     r.add_argument("--executor", default="local", help="local | ray")
     r.add_argument("--workers", type=int, default=None, help="worker processes (default: number of cores)")
+    r.add_argument("--max-memory", default=None, metavar="SIZE",
+                   help="keep this process and its local workers together under SIZE (e.g. 6G, 3500M) by running "
+                        "fewer workers; a stage starts with as many as fit at its last run's worker peak")
     r.add_argument("--ray-address", default=None, help="existing Ray cluster (default: start a local one)")
     r.add_argument("--ray-code", choices=("ship", "installed"), default="ship",
                    help="on a cluster: send this project's code with the run (default), or use the copy installed "
@@ -141,7 +145,8 @@ def _dispatch(app: App, args) -> int:
         if args.ray_retries is not None and args.ray_retries < 0:
             raise PipelineError(f"--ray-retries: expected an integer >= 0, got {args.ray_retries}")
         executor = Executor(args.executor, args.workers, args.ray_address, ray_ship_code=args.ray_code == "ship",
-                            ray_retries=args.ray_retries, ray_store=args.ray_store)
+                            ray_retries=args.ray_retries, ray_store=args.ray_store,
+                            max_memory_mb=parse_size_mb(args.max_memory) if args.max_memory is not None else None)
         try:
             wait = args.lock_wait
             if wait is not None and (not math.isfinite(wait) or wait < 0):   # nan or inf: wait forever or never
@@ -159,6 +164,17 @@ def _dispatch(app: App, args) -> int:
         print(f"run: {ran} ran, {len(done) - ran} cached ({time.time() - t0:.1f} s)", file=sys.stderr)
         return 0
     raise AssertionError(args.command)
+
+
+def parse_size_mb(text: str) -> float:
+    """'6G', '6GB', '3500M', '3500MB' (binary units, any case) -> MB."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([MG])(?:I?B)?\s*", text, re.IGNORECASE)
+    if m is None:
+        raise PipelineError(f"--max-memory: expected a size such as 6G or 3500M, got {text!r}")
+    value = float(m.group(1)) * (1024 if m.group(2).upper() == "G" else 1)
+    if value <= 0:
+        raise PipelineError(f"--max-memory: expected a size above 0, got {text!r}")
+    return value
 
 
 def _guard(fn, app: App) -> int:

@@ -312,7 +312,7 @@ class Engine:
                           variant=inst.variant, variant_overrides=res.parts.get("variants", {}),
                           gathered=stage.deps_all_variants, declared=(*stage.outputs, *stage.optional_outputs))
             t0 = time.time()
-            self.executor.begin(f"{name}@{res.key}")
+            self.executor.begin(f"{name}@{res.key}", self._expected_worker_mb(name))
             try:
                 stage.function()(ctx)
                 check_outputs(name, [p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file()],
@@ -343,6 +343,16 @@ class Engine:
             if moved is not None:
                 print(f"[{name}] the invalid artifact was moved to {self.store.rel(moved)}", file=sys.stderr, flush=True)
             return record, "ran", ""
+
+    def _expected_worker_mb(self, name: str) -> float | None:
+        """The largest worker peak (MB) of the instance's last build, from its latest artifact: what a
+        memory-bounded executor sizes its pool by. None when it never ran or recorded no worker."""
+        latest = self.store.latest(self.instance(name).stage, self.latest_name(name))
+        workers = ((latest.meta.get("peak_rss_mb") or {}).get("workers") or []) if latest is not None else []
+        try:
+            return max(float(w) for w in workers) if workers else None
+        except (TypeError, ValueError):
+            return None
 
     def _peaks(self) -> dict:
         """Peak resident memory (MB) while the stage ran: this process, and each worker that ran its items."""

@@ -18,6 +18,13 @@ the calling process, which lives for the whole run, does not grow with the items
 `imap_unordered` hands (index, result) pairs out as items finish, so a caller that writes and drops
 each holds the few it has not read yet, not all. Ray (a local one or an existing
 cluster, with its code, version and store checks and retries) lives in `pipeline.ray_cluster`.
+
+`max_memory_mb` bounds the resident memory of the calling process and its local workers together by
+running fewer workers, never by failing: a stage starts with as many workers as the limit leaves room
+for at the peak its workers reached when it last ran (`begin(scope, expected_worker_mb)`), and when
+the processes together go over the limit while items run, no new item is started until the running
+ones finish, and the rest run in one worker fewer. The limit cannot go below one worker: a single
+item larger than the limit still runs.
 """
 from __future__ import annotations
 
@@ -31,6 +38,7 @@ from pipeline.progress import Progress
 EXECUTORS = ("local", "ray")
 RAY_RETRIES = 3       # an item lost with its Ray worker or node is re-run this often
 RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
+MEMORY_POLL_S = 0.5   # how often a map under `max_memory_mb` samples the processes' resident memory
 
 
 def default_workers() -> int:
@@ -97,11 +105,21 @@ class Scoped:
 class Executor:
     def __init__(self, kind: str = "local", workers: int | None = None, ray_address: str | None = None,
                  release: str = "", recycle_mb: float = RECYCLE_MB, ray_ship_code: bool = True,
-                 ray_retries: int | None = None, ray_store: str = "auto"):
+                 ray_retries: int | None = None, ray_store: str = "auto", max_memory_mb: float | None = None):
         if kind not in EXECUTORS:
             raise PipelineError(f"--executor: unknown executor '{kind}'; expected one of {', '.join(EXECUTORS)}")
         if workers is not None and workers < 1:
             raise PipelineError(f"--workers: expected an integer >= 1, got {workers}")
+        if max_memory_mb is not None:
+            if not max_memory_mb > 0:
+                raise PipelineError(f"--max-memory: expected a size above 0, got {max_memory_mb} MB")
+            if kind == "ray":
+                raise PipelineError("--max-memory: bounds the local executor's workers; on Ray, give the nodes "
+                                    "their memory (ray start --memory) instead")
+        self.max_memory_mb = max_memory_mb
+        self._cap: int | None = None     # workers allowed for the rest of the scope after going over the limit
+        self._expected_mb: float | None = None
+        self.lowered = 0           # times a map went over max_memory_mb and dropped a worker (tests, logs)
         self.kind = kind
         self.workers = workers or default_workers()
         self.ray_address = ray_address
@@ -113,6 +131,7 @@ class Executor:
         self.deployment = None     # pipeline.ray_cluster.Deployment: what cluster nodes must share (the engine sets it)
         self._ray = None
         self._pool = None
+        self._pool_size = 0
         self.release = release     # the application's "module:function" that drops a scope's resources
         self._scope = self._scope_base = None
         self._maps = 0             # fresh maps within the scope (each a scope of its own)
@@ -120,11 +139,14 @@ class Executor:
         self.recycle_mb = recycle_mb
         self.recycled = 0          # worker pools replaced at a stage boundary (tests, logs)
 
-    def begin(self, scope) -> None:
-        """Start a scope (one stage instance): later map items run in it; peaks are counted afresh."""
+    def begin(self, scope, expected_worker_mb: float | None = None) -> None:
+        """Start a scope (one stage instance): later map items run in it; peaks are counted afresh.
+        `expected_worker_mb`: the largest worker peak of the scope's last run, if known (sizes the pool
+        under `max_memory_mb`)."""
         self._scope = self._scope_base = scope
         self._maps = 0
         self._peaks = {}
+        self._cap, self._expected_mb = None, expected_worker_mb
         self._shed_idle_workers()          # the next map starts fresh workers
         enter_scope(scope, self.release)   # in-process items and the stage body share this process
 
@@ -141,6 +163,23 @@ class Executor:
             if kb is not None:
                 out[pid] = kb / 1024
         return out
+
+    def tree_rss_mb(self) -> float:
+        """Resident MB of this process and its live local workers together."""
+        return memory.rss_mb() + sum(self.worker_rss_mb().values())
+
+    def pool_size(self) -> int:
+        """Workers the next local map runs with: all of them, or under `max_memory_mb` as many as fit
+        beside this process at the scope's expected worker peak, and never more than the scope was
+        lowered to; at least one."""
+        n = self.workers
+        if self.max_memory_mb is None:
+            return n
+        if self._expected_mb:
+            n = min(n, int((self.max_memory_mb - memory.rss_mb()) // self._expected_mb))
+        if self._cap is not None:
+            n = min(n, self._cap)
+        return max(1, n)
 
     def peaks_mb(self) -> dict[int, float]:
         """{pid: peak resident MB} of every process that ran an item of the current scope."""
@@ -183,7 +222,8 @@ class Executor:
             # it leaves behind (allocator pages, libraries) goes when that worker is recycled, while the
             # calling process lives for the whole run
             self._shed_idle_workers()
-        results = self._imap_processes(call, items, progress)
+        results = (self._imap_processes(call, items, progress) if self.max_memory_mb is None
+                   else self._imap_bounded(call, items, progress))
         return self._retiring(results) if retire else results
 
     def _retiring(self, results):
@@ -214,15 +254,19 @@ class Executor:
             self._close_pool()
             self.recycled += 1
 
-    def _processes(self):
-        """The warm pool of worker processes (started on first use)."""
+    def _processes(self, size: int | None = None):
+        """The warm pool of worker processes (started on first use; restarted to change its size)."""
+        size = size or self.workers
+        if self._pool is not None and self._pool_size != size:
+            self._close_pool()
         if self._pool is None:
             # imported here: a fully cached run never needs them
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
             ctx = mp.get_context("spawn")  # fork is unsafe with GL contexts and torch thread pools
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
+            self._pool_size = size
+            self._pool = ProcessPoolExecutor(max_workers=size, mp_context=ctx,
                                              initializer=die_with_parent, initargs=(os.getpid(),))
         return self._pool
 
@@ -243,6 +287,45 @@ class Executor:
             for fut in pending:
                 fut.cancel()
             self._close_pool()   # a failed or broken pool is never reused
+            raise
+
+    def _imap_bounded(self, fn, items, progress):
+        """`_imap_processes` under `max_memory_mb`: at most `pool_size()` items run at once; going over
+        the limit stops new submissions, lets the running items finish (their results are handed out
+        as they come) and restarts the pool with one worker fewer, which the rest of the scope keeps."""
+        import sys
+        from collections import deque
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        size = self.pool_size()
+        pool = self._processes(size)
+        queue, pending = deque(enumerate(items)), {}
+        try:
+            while queue or pending:
+                while queue and len(pending) < size:
+                    i, item = queue.popleft()
+                    pending[pool.submit(fn, item)] = i
+                done, _ = wait(pending, timeout=MEMORY_POLL_S, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=pending.get):
+                    i = pending.pop(fut)
+                    result = self._record(fut.result())
+                    progress.update()
+                    yield i, result
+                if size > 1 and queue and (used := self.tree_rss_mb()) > self.max_memory_mb:
+                    size = self._cap = size - 1
+                    self.lowered += 1
+                    print(f"[memory] {used / 1024:.2f} GB in use, over the {self.max_memory_mb / 1024:.2f} GB "
+                          f"limit: the running items finish, then {size} worker(s)", file=sys.stderr, flush=True)
+                    for fut in sorted(wait(pending).done, key=pending.get):
+                        i = pending.pop(fut)
+                        result = self._record(fut.result())
+                        progress.update()
+                        yield i, result
+                    pool = self._processes(size)
+        except BaseException:    # as in _imap_processes: a failed or broken pool is never reused
+            for fut in pending:
+                fut.cancel()
+            self._close_pool()
             raise
 
     def _close_pool(self) -> None:

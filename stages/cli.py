@@ -7,7 +7,6 @@ import importlib
 import sys
 
 from pipeline.cli import main as pipeline_main
-from stages.app import build_app
 
 TOOLS = {
     "schedule": ("print a scheduler's V/L decision string", "ulap.cli.schedule"),
@@ -48,6 +47,10 @@ def split_project(argv: list[str]) -> tuple[str | None, list[str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # imported here, not at the top: a worker process started by `spawn` imports the `ulap` script (this
+    # module) as its main module, and should not load the stages' libraries (torch, MuJoCo) with it
+    from stages.app import build_app
+
     project, argv = split_project(list(sys.argv[1:] if argv is None else argv))
     app = build_app(project)
     app.tools = {name: (help_text, _tool(mod)) for name, (help_text, mod) in TOOLS.items()}

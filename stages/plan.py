@@ -3,13 +3,9 @@ VLA calls/s, which mixture of local fractions per task maximizes fleet success; 
 server that keeps every task at >= 95 % retention."""
 from __future__ import annotations
 
-from ulap.analysis.planner import (
-    format_plan,
-    grid_options,
-    min_capacity_for_retention,
-    plan_fleet,
-)
+from ulap.analysis.planner import format_plan, grid_options
 from ulap.io.tables import PLAN, SUMMARY
+from ulap.jobs.plan import plan_job
 
 
 def run(ctx):
@@ -23,8 +19,11 @@ def run(ctx):
     missing = sorted(set(p["robots"]) - set(options))
     if missing:
         raise ValueError(f"plan.robots: tasks {missing} were not evaluated (evaluated: {sorted(options)})")
-    plan = plan_fleet(options, p["robots"], p["capacity"], p["decision_rate"])
-    floor = min_capacity_for_retention(options, p["robots"], p["decision_rate"], p["retention"])
+    # solved in a worker that is closed after (cvxpy stays in no long-lived process)
+    (solved,) = ctx.map(plan_job, [{"options": options, "robots": dict(p["robots"]), "capacity": p["capacity"],
+                                   "decision_rate": p["decision_rate"], "retention": p["retention"]}],
+                        desc="fleet plan", retire=True)
+    plan, floor = solved["plan"], solved["floor"]
     text = format_plan(plan, p["decision_rate"], floor, p["retention"])
     ctx.output("plan.txt").write_text(text + "\n")
     out = []

@@ -1,6 +1,6 @@
 """Training jobs: for the `train` stage, examples from cached features, one ensemble member per job, and
 the embeddings that calibrate the App. D risk score; for the `base` stage, the learned base's behaviour
-cloning."""
+cloning; for the `act` stage, the ACT baseline."""
 from __future__ import annotations
 
 import sys
@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 from safetensors.numpy import load_file
 
+from ulap.baselines.act.train import ACTTrainConfig, config_for, train_act
 from ulap.control.risk import EmbeddingRisk
 from ulap.learned.config import BaseTrainSettings
 from ulap.learned.train import train_base
 from ulap.predictor.device import torch_threads
 from ulap.predictor.ensemble import Ensemble
 from ulap.predictor.model import ULAPConfig
-from ulap.training.dataset import Partition, build_examples, compute_stats
+from ulap.training.dataset import Partition, build_examples, compute_stats, member_partitions
 from ulap.training.trainer import TrainConfig, train_member
 
 
@@ -118,5 +119,30 @@ def train_base_job(job: dict) -> dict:
     trained = train_base(ex, job["architecture"], job["size"], settings, job["tasks"], progress=progress)
     seconds = time.perf_counter() - t0
     part = trained.partition
+    return {"trained": trained, "seconds": seconds, "stats": compute_stats(ex, part.train).to_dict(),
+            "examples": {"train": int(len(ex.rows(part.train))), "val": int(len(ex.rows(part.val)))}}
+
+
+def train_act_job(job: dict) -> dict:
+    """Train the ACT baseline (App. B) on the features under job["feature_dir"] (FEATURES rows job["rows"]),
+    in a worker: ULAP's episode split (member 0's partition of job["split_seed"]), job["act"] the
+    manifest's [act] table. Returns the trained ACT, its training time, and the training-partition
+    statistics and example counts recomputed from the examples (what the stage checks against the
+    saved checkpoint)."""
+    a = job["act"]
+    ex = examples_for(job)
+    part = member_partitions(ex.episode_task_map(), job["split_seed"], [0])[0]
+    config = config_for(a["size"], ex, len(job["tasks"]), a["kl_weight"])
+    tc = ACTTrainConfig(epochs=a["epochs"], batch_size=a["batch_size"], lr=a["lr"], weight_decay=a["weight_decay"],
+                        seed=a["seed"], threads=a["threads"], max_train_examples=a["max_train_examples"])
+
+    def progress(row):
+        print(f"[act] epoch {row['epoch']}/{row['epochs']} loss {row['train_loss']:.4f} (l1 {row['train_l1']:.4f} "
+              f"kl {row['train_kl']:.4f}) val l1 {row['val_l1']:.4f} selected {row['selected_epoch']}",
+              file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    trained = train_act(ex, part, config, tc, job["tasks"], progress)
+    seconds = time.perf_counter() - t0
     return {"trained": trained, "seconds": seconds, "stats": compute_stats(ex, part.train).to_dict(),
             "examples": {"train": int(len(ex.rows(part.train))), "val": int(len(ex.rows(part.val)))}}

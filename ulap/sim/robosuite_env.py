@@ -13,6 +13,7 @@ Physics (see PhysicsSettings): 20 Hz control as in robosuite; the MuJoCo timeste
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -25,14 +26,6 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-logging.disable(logging.WARNING)  # robosuite prints macro/robot-model warnings on import
-try:
-    import robosuite
-    import robosuite.macros as rs_macros
-finally:
-    logging.disable(logging.NOTSET)
-logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-
 from ulap.io.observation import IMAGE, PRIVILEGED, PROMPT, STATE, TASK, WRIST_IMAGE  # noqa: E402
 from ulap.sim.benchmark import ActionLayout  # noqa: E402
 from ulap.sim.disturbances import Drift  # noqa: E402
@@ -44,7 +37,20 @@ CAMERAS = {IMAGE: "agentview", WRIST_IMAGE: "robot0_eye_in_hand"}
 ACTION = ActionLayout(dim=7, position=(0, 1, 2), rotation=(3, 4, 5), gripper=(6,), low=(-1.0,) * 7,
                       high=(1.0,) * 7, gripper_close=1.0, position_scale_m=0.05)
 STATE_DIM = 8   # eef pos 3 + axis-angle 3 + gripper qpos 2 (SimEnv.observe)
-_RS_DIR = os.path.dirname(robosuite.__file__)
+
+
+@functools.cache
+def _robosuite():
+    """robosuite and its macros, imported on the first SimEnv: a process that only names tasks or reads
+    records (the run's own process) does not load robosuite and its numba kernels (~125 MB)."""
+    logging.disable(logging.WARNING)  # robosuite prints macro/robot-model warnings on import
+    try:
+        import robosuite
+        import robosuite.macros as rs_macros
+    finally:
+        logging.disable(logging.NOTSET)
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    return robosuite, rs_macros
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,7 @@ class SimEnv:
         self.render_settings = render
         self._substeps = physics.substeps()
         self.scene_seed = zlib.crc32(self.spec.id.encode()) if scene_seed is None else int(scene_seed)
+        robosuite, rs_macros = _robosuite()
         rs_macros.SIMULATION_TIMESTEP = physics.timestep  # read by robosuite at model/controller build
         saved = np.random.get_state()
         try:
@@ -97,7 +104,7 @@ class SimEnv:
                 horizon=10**9, ignore_done=True, hard_reset=False, **self.spec.env_kwargs)
         finally:
             np.random.set_state(saved)
-        xml = self._env.model.get_xml().replace(_RS_DIR, "ROBOSUITE")
+        xml = self._env.model.get_xml().replace(os.path.dirname(robosuite.__file__), "ROBOSUITE")
         self.model_sha256 = hashlib.sha256(xml.encode()).hexdigest()
         self._robot = self._env.robots[0]
         self._renderer: CameraRenderer | None = None
@@ -118,7 +125,7 @@ class SimEnv:
     def reset(self, seed: int) -> dict:
         """Start an episode whose randomness derives from `seed` only; returns obs without images."""
         seed = int(seed)
-        rs_macros.SIMULATION_TIMESTEP = self.physics.timestep  # controllers are rebuilt at reset
+        _robosuite()[1].SIMULATION_TIMESTEP = self.physics.timestep  # controllers are rebuilt at reset
         saved = np.random.get_state()
         try:
             np.random.seed(seed % 2**32)
