@@ -125,6 +125,34 @@ class _Drop(torch.autograd.Function):
         return (grad * ctx.scale).masked_fill_(dropped, 0.0), None, None
 
 
+class _DropAttend(torch.autograd.Function):
+    """drop(p) @ v for attention probabilities p [B, h, n, m] and values v [B, h, m, d], with a given
+    boolean `dropped` mask. The backward pass keeps p (softmax's backward keeps it anyway), the 1-byte
+    mask and v, and recomputes the dropped probabilities, instead of keeping them: 41 MB less per layer
+    at batch 96 with 116 tokens and 8 heads, for ~3 % more time per training step here. The products are the batched matrix products that
+    torch.matmul and its autograd compute, in the same layout, so the numbers are the same bit for bit
+    (tests/ulap/predictor/test_model.py)."""
+
+    @staticmethod
+    def forward(ctx, p, dropped, scale: float, v):
+        b, h, n, m = p.shape
+        v3 = v.reshape(b * h, m, v.shape[-1])
+        ctx.save_for_backward(p, dropped, v3)
+        ctx.scale = scale
+        dropped_p = (p * scale).masked_fill_(dropped, 0.0).reshape(b * h, n, m)
+        return dropped_p.bmm(v3).view(b, h, n, v.shape[-1])
+
+    @staticmethod
+    def backward(ctx, grad):
+        p, dropped, v3 = ctx.saved_tensors
+        b, h, n, m = p.shape
+        dropped_p = (p * ctx.scale).masked_fill_(dropped, 0.0).reshape(b * h, n, m)
+        g3 = grad.reshape(b * h, n, grad.shape[-1])
+        grad_p = g3.bmm(v3.transpose(1, 2)).view(b, h, n, m)
+        grad_v = dropped_p.transpose(1, 2).bmm(g3).view(b, h, m, grad.shape[-1])
+        return (grad_p * ctx.scale).masked_fill_(dropped, 0.0), None, None, grad_v
+
+
 class Dropping(nn.Module):
     """Base for blocks with dropout. With `rng` (a numpy Generator) set, masks come from it: 32-bit
     integers thresholded at p (drop probability round(p*2^32)/2^32), ~2x faster than torch's CPU
@@ -135,14 +163,25 @@ class Dropping(nn.Module):
         self.p = float(p)
         self.rng: np.random.Generator | None = None
 
+    def _mask(self, shape) -> tuple[torch.Tensor, float]:
+        """(dropped, scale): a boolean mask drawn from `rng` and the inverted-dropout scale."""
+        k = round(self.p * 2 ** 32)
+        bits = torch.from_numpy(self.rng.integers(-2 ** 31, 2 ** 31, size=tuple(shape), dtype=np.int32))
+        return bits < k - 2 ** 31, 1.0 / (1.0 - k / 2 ** 32)
+
     def drop(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.p == 0.0:
             return x
         if self.rng is None or x.device.type != "cpu":
             return F.dropout(x, self.p, True)
-        k = round(self.p * 2 ** 32)
-        bits = torch.from_numpy(self.rng.integers(-2 ** 31, 2 ** 31, size=tuple(x.shape), dtype=np.int32))
-        return _Drop.apply(x, bits < k - 2 ** 31, 1.0 / (1.0 - k / 2 ** 32))
+        return _Drop.apply(x, *self._mask(x.shape))
+
+    def drop_attend(self, probs: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """drop(probs) @ v, in training with dropout on. With `rng` the dropped copy of the attention
+        probabilities is not kept for the backward pass (see _DropAttend)."""
+        if self.rng is None or probs.device.type != "cpu":
+            return torch.matmul(self.drop(probs), v)
+        return _DropAttend.apply(probs, *self._mask(probs.shape), v)
 
 
 class Block(Dropping):
@@ -174,7 +213,7 @@ class Block(Dropping):
             q, k, v = self.qkv(h).view(b, n, 3, self.heads, hd).permute(2, 0, 3, 1, 4)
         if self.training and self.p > 0:  # explicit attention so the probability dropout uses self.drop
             scores = torch.matmul(q * (hd ** -0.5), k.transpose(-1, -2))
-            a = torch.matmul(self.drop(torch.softmax(scores, dim=-1)), v)
+            a = self.drop_attend(torch.softmax(scores, dim=-1), v)
         else:
             a = F.scaled_dot_product_attention(q, k, v)
         a = a.transpose(1, 2).reshape(b, x.shape[1], w)

@@ -129,3 +129,51 @@ def test_last_layer_computes_only_the_aggregation_token_exactly():
     layer = model.trunk.layers[-1]
     with torch.no_grad():
         assert torch.allclose(layer(x, first_only=True)[:, 0], layer(x)[:, 0], atol=1e-5)
+
+
+def _train_step(model, args, seed):
+    model.train()
+    model.set_dropout_rng(np.random.default_rng(seed))
+    model.zero_grad(set_to_none=True)
+    out, emb = model(*args)
+    (out.square().mean() + emb.sum()).backward()
+    return out.detach(), [p.grad for p in model.parameters()]
+
+
+@pytest.mark.parametrize("batch, threads", [(96, 1), (7, 2)])
+def test_attention_dropout_keeps_no_dropped_copy_and_gives_the_same_bits(monkeypatch, batch, threads):
+    """The fused drop(p) @ v against the plain torch.matmul(drop(p), v) with the same masks: the same
+    output and gradients bit for bit, and one attention-sized tensor less kept per full layer."""
+    from ulap.predictor.model import Dropping
+
+    config = ULAPConfig(horizon=16, action_dim=4, proprio_dim=39, num_views=2, grid=7, num_tasks=10, feature_dim=192)
+    torch.manual_seed(0)
+    model = ULAP(config)
+    args = (torch.randn(batch, 2, 192, 7, 7), torch.randn(batch, 39), torch.randn(batch, 16, 4),
+            torch.randint(0, 10, (batch,)))
+
+    def saved_bytes():
+        storages = {}
+
+        def pack(t):
+            storages[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            _train_step(model, args, 0)
+        return sum(storages.values())
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        fused, fused_bytes = _train_step(model, args, 0), saved_bytes()
+        monkeypatch.setattr(Dropping, "drop_attend", lambda self, probs, v: torch.matmul(self.drop(probs), v))
+        plain, plain_bytes = _train_step(model, args, 0), saved_bytes()
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(fused[0], plain[0])
+    assert all(torch.equal(a, b) for a, b in zip(fused[1], plain[1]))
+    tokens = config.num_tokens
+    attention = batch * config.heads * tokens * tokens * 4            # one float32 [B, h, n, n]
+    full_layers = config.layers - 1                                   # the last computes one query token
+    assert plain_bytes - fused_bytes >= full_layers * attention
