@@ -97,3 +97,20 @@ def test_the_limit_is_refused_on_ray_and_below_zero():
         Executor("ray", 2, max_memory_mb=4096)
     with pytest.raises(PipelineError, match="--max-memory: expected a size above 0"):
         Executor("local", 2, max_memory_mb=0)
+
+
+def test_a_run_under_a_limit_sizes_each_stage_by_its_last_worker_peak(demo):
+    demo.cli("run", "numbers", "--workers", "2")
+    assert demo.meta("numbers")["peak_rss_mb"]["workers"]          # the peak the next run sizes by
+    before = (demo.artifact_dir("numbers") / "numbers.csv").read_text()
+    proc = demo.cli("run", "numbers", "--force", "numbers", "--workers", "2", "--max-memory", "1M")
+    assert len(demo.meta("numbers")["peak_rss_mb"]["workers"]) == 1   # one worker from the start ...
+    assert "over the" not in proc.stderr                               # ... not lowered while running
+    assert (demo.artifact_dir("numbers") / "numbers.csv").read_text() == before
+
+
+def test_a_bad_limit_on_the_command_line_is_a_one_line_error(demo):
+    proc = demo.cli("run", "--max-memory", "lots", check=False)
+    err = proc.stderr.strip()
+    assert proc.returncode != 0 and "--max-memory: expected a size such as 6G or 3500M, got 'lots'" in err
+    assert len(err.splitlines()) == 1 and not (demo.root / "artifacts" / "numbers").exists()
