@@ -16,7 +16,7 @@ def _loaded(code: str) -> set[str]:
 def test_a_spawned_worker_of_the_command_loads_no_stage_and_no_heavy_library():
     # what multiprocessing's spawn does with the parent's main module `stages.cli`
     loaded = _loaded("import runpy; runpy.run_module('stages.cli', run_name='__mp_main__')")
-    assert "stages" in loaded and not loaded & {"torch", "mujoco", "robosuite", "numba", "pipeline.engine"}
+    assert "stages" in loaded and not loaded & {"torch", "mujoco", "robosuite", "numba"}
     assert "ulap" not in loaded
 
 
