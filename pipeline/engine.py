@@ -346,7 +346,10 @@ class Engine:
 
     def _expected_worker_mb(self, name: str) -> float | None:
         """The largest worker peak (MB) of the instance's last build, from its latest artifact: what a
-        memory-bounded executor sizes its pool by. None when it never ran or recorded no worker."""
+        memory-bounded executor sizes its pool by. None when it never ran or recorded no worker, and
+        without a memory limit (nothing is read then)."""
+        if getattr(self.executor, "max_memory_mb", None) is None:
+            return None
         latest = self.store.latest(self.instance(name).stage, self.latest_name(name))
         workers = ((latest.meta.get("peak_rss_mb") or {}).get("workers") or []) if latest is not None else []
         try:

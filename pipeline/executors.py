@@ -278,16 +278,21 @@ class Executor:
         try:
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in sorted(done, key=pending.get):   # several at once: in item order
-                    i = pending.pop(fut)
-                    result = self._record(fut.result())
-                    progress.update()
-                    yield i, result
+                yield from self._hand_out(done, pending, progress)
         except BaseException:    # an item failed, or the caller stopped reading (its own error)
             for fut in pending:
                 fut.cancel()
             self._close_pool()   # a failed or broken pool is never reused
             raise
+
+    def _hand_out(self, done, pending: dict, progress):
+        """(index, result) of the finished futures `done`, several at once in item order, each taken
+        out of `pending` (future -> item index)."""
+        for fut in sorted(done, key=pending.get):
+            i = pending.pop(fut)
+            result = self._record(fut.result())
+            progress.update()
+            yield i, result
 
     def _imap_bounded(self, fn, items, progress):
         """`_imap_processes` under `max_memory_mb`: at most `pool_size()` items run at once; going over
@@ -306,21 +311,13 @@ class Executor:
                     i, item = queue.popleft()
                     pending[pool.submit(fn, item)] = i
                 done, _ = wait(pending, timeout=MEMORY_POLL_S, return_when=FIRST_COMPLETED)
-                for fut in sorted(done, key=pending.get):
-                    i = pending.pop(fut)
-                    result = self._record(fut.result())
-                    progress.update()
-                    yield i, result
+                yield from self._hand_out(done, pending, progress)
                 if size > 1 and queue and (used := self.tree_rss_mb()) > self.max_memory_mb:
                     size = self._cap = size - 1
                     self.lowered += 1
                     print(f"[memory] {used / 1024:.2f} GB in use, over the {self.max_memory_mb / 1024:.2f} GB "
                           f"limit: the running items finish, then {size} worker(s)", file=sys.stderr, flush=True)
-                    for fut in sorted(wait(pending).done, key=pending.get):
-                        i = pending.pop(fut)
-                        result = self._record(fut.result())
-                        progress.update()
-                        yield i, result
+                    yield from self._hand_out(wait(pending).done, pending, progress)
                     pool = self._processes(size)
         except BaseException:    # as in _imap_processes: a failed or broken pool is never reused
             for fut in pending:

@@ -16,7 +16,7 @@ PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 # cli, explain (status text), maintenance (verify/gc/show), locks, progress, errors: not artifact-shaping
 SHAPING = ("app.py", "codehash.py", "engine.py", "environment.py", "executors.py", "hashing.py",
            "manifest.py", "params.py", "ray_cluster.py", "ray_transfer.py", "stage.py", "statcache.py", "store.py")
-PINNED = (4, '0a3e4cb803d8a99ca08df13e2f7c9d60f3892e79afaa95451f049fc190f8410c')
+PINNED = (4, '4bb7287811a1ade5822f1d48c2d8c723141e48d03ca465f329b6ed13fe2da46c')
 
 
 def shaping_hash() -> str:
