@@ -4,8 +4,10 @@ One training step (batch 96, the default robosuite shapes: 2 views of 7x7x320 Ef
 features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member trains in `train`:
 - samples/s of the step as `ulap.training.trainer` runs it (forward, Smooth-L1, backward, AdamW, inside
   `ulap.training.heap.steady_heap`), split into forward / backward / optimizer, beside the previous
-  implementation (the same step on glibc's default heap, which re-faults the large blocks every step)
-  and the same step without dropout (what the seeded dropout masks cost);
+  implementation (the step as it was before the speed work: float dropout masks kept for the backward
+  pass, the dropped attention probabilities kept too, masks drawn through `Generator.integers`, on
+  glibc's default heap, which re-faults the large blocks every step; the same mask stream, so the
+  same numbers) and the same step without dropout (what the seeded dropout masks cost now);
 - the model's FLOPs per sample (counted from its matrix products) and the fraction of the float32
   GEMM rate measured here on the model's own shapes (the CPU's practical peak);
 - bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU.
@@ -27,7 +29,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ulap.predictor.model import ULAP, ULAPConfig  # noqa: E402
+from ulap.predictor.model import ULAP, Dropping, ULAPConfig  # noqa: E402
 from ulap.training.heap import steady_heap  # noqa: E402
 from ulap.training.trainer import masked_smooth_l1  # noqa: E402
 
@@ -45,8 +47,42 @@ def batch(seed: int = 0):
             torch.zeros(B, dtype=torch.long), torch.randn(B, 16, 7, generator=g), torch.ones(B, 16))
 
 
-def step_times(c: ULAPConfig, steps: int, steady: bool = True) -> dict:
-    with steady_heap() if steady else contextlib.nullcontext():
+class _MaskMul(torch.autograd.Function):
+    """The previous dropout: x times a float mask (0 or the inverted-dropout scale), the mask kept."""
+
+    @staticmethod
+    def forward(ctx, x, mask):
+        ctx.save_for_backward(mask)
+        return x * mask
+
+    @staticmethod
+    def backward(ctx, grad):
+        (mask,) = ctx.saved_tensors
+        return grad * mask, None
+
+
+def _previous_drop(self: Dropping, x: torch.Tensor) -> torch.Tensor:
+    if not self.training or self.p == 0.0:
+        return x
+    k = round(self.p * 2 ** 32)
+    bits = torch.from_numpy(self.rng.integers(-2 ** 31, 2 ** 31, size=tuple(x.shape), dtype=np.int32))
+    return _MaskMul.apply(x, torch.where(bits >= k - 2 ** 31, 1.0 / (1.0 - k / 2 ** 32), 0.0))
+
+
+@contextlib.contextmanager
+def previous_implementation():
+    """Dropping's methods as they were before the speed work, and glibc's default heap."""
+    saved = Dropping.drop, Dropping.drop_attend
+    Dropping.drop = _previous_drop
+    Dropping.drop_attend = lambda self, probs, v: torch.matmul(self.drop(probs), v)
+    try:
+        yield
+    finally:
+        Dropping.drop, Dropping.drop_attend = saved
+
+
+def step_times(c: ULAPConfig, steps: int, previous: bool = False) -> dict:
+    with previous_implementation() if previous else steady_heap():
         return _step_times(c, steps)
 
 
@@ -72,7 +108,7 @@ def _step_times(c: ULAPConfig, steps: int) -> dict:
             parts.append((t1 - t0, t2 - t1, t3 - t2))
     fwd, bwd, optim = (float(np.median([p[k] for p in parts])) for k in range(3))
     total = fwd + bwd + optim
-    return {"samples_per_s": round(B / total, 1), "step_ms": round(total * 1e3, 1),
+    return {"samples_per_s": round(B / total, 1), "step_ms": round(total * 1e3, 1), "last_loss": float(loss),
             "forward_ms": round(fwd * 1e3, 1), "backward_ms": round(bwd * 1e3, 1), "optimizer_ms": round(optim * 1e3, 1)}
 
 
@@ -110,7 +146,7 @@ def main(argv=None) -> int:
     fp32 = {name: round(gemm_rate(*s), 1) for name, s in shapes.items()}
     bf16 = {name: round(gemm_rate(*s, dtype=torch.bfloat16, reps=2), 1) for name, s in shapes.items()}
     peak = max(fp32.values())
-    previous = step_times(config(), args.steps, steady=False)   # first: glibc's thresholds as a fresh worker has them
+    previous = step_times(config(), args.steps, previous=True)   # first: glibc's thresholds as a fresh worker has them
     train = step_times(config(), args.steps)
     no_dropout = step_times(config(dropout=0.0), args.steps)
     fwd_flops = count_flops(config())
@@ -123,6 +159,7 @@ def main(argv=None) -> int:
         "forward_mflop_per_sample": round(fwd_flops / 1e6, 1),
         "train_step": train, "train_step_previous": previous,
         "speedup_over_previous": round(train["samples_per_s"] / previous["samples_per_s"], 2),
+        "same_loss_as_previous": train["last_loss"] == previous["last_loss"],   # same masks, same numbers
         "train_step_without_dropout": no_dropout,
         "achieved_gflops": round(achieved, 1), "fraction_of_gemm_peak": round(achieved / peak, 3),
         "gemm_bound_samples_per_s": round(peak * 1e9 / step_flops, 1),

@@ -8,6 +8,12 @@ every block comes from the heap and freed memory stays there for the next step (
 no faults after warmup; the numerics are untouched). On entry the heap is trimmed, so the pages that
 building the examples freed are not carried under the training's blocks; on exit it is trimmed again
 and large blocks go back to mmap, so the memory is returned once training ends.
+
+Passes of another shape inside a training loop (validation at a larger batch) run under `mmap_blocks()`,
+and after `steady_heap()` the mmap threshold stays fixed at 1 MiB: glibc otherwise raises its threshold
+to the largest block freed (up to 32 MiB), after which a batch-256 inference pass leaves its freed blocks
+in the heap. Measured on the MT10 member's App. D risk-bank pass: peak 1,031 -> 826 MB, and 742 -> 494 MB
+resident once it ends, for ~10 % more time in that pass.
 """
 from __future__ import annotations
 
@@ -16,9 +22,10 @@ from contextlib import contextmanager
 
 # mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -3, -4
-AFTER_MMAP_THRESHOLD = 32 << 20     # glibc's dynamic threshold's ceiling: blocks above it mmap again
+AFTER_MMAP_THRESHOLD = 1 << 20      # fixed: blocks of 1 MiB and more are fresh mmaps, returned when freed
 AFTER_TRIM_THRESHOLD = 64 << 20
 DEFAULT_MMAP_MAX = 65536
+_steady = False                     # inside steady_heap() (glibc has no getter for its parameters)
 
 
 def _libc():
@@ -40,18 +47,38 @@ def release_free() -> None:
 
 
 @contextmanager
+def mmap_blocks():
+    """Inside `steady_heap()`: serve blocks of 1 MiB and more by fresh mmaps for the duration, so a pass
+    whose blocks differ in size from the training step's (validation at batch 256) neither splits the
+    training's free blocks nor leaves its own in the heap. Outside `steady_heap()`, a no-op."""
+    libc = _libc()
+    if libc is None or not _steady:
+        yield
+        return
+    libc.mallopt(M_MMAP_MAX, DEFAULT_MMAP_MAX)
+    libc.mallopt(M_MMAP_THRESHOLD, AFTER_MMAP_THRESHOLD)
+    try:
+        yield
+    finally:
+        libc.mallopt(M_MMAP_MAX, 0)
+
+
+@contextmanager
 def steady_heap():
     """Keep freed blocks in the heap for the duration (see the module docstring)."""
     libc = _libc()
     if libc is None:
         yield
         return
+    global _steady
     libc.malloc_trim(0)   # what came before (loading the examples: ~120-175 MB freed) does not stay resident
     libc.mallopt(M_MMAP_MAX, 0)
     libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    _steady = True
     try:
         yield
     finally:
+        _steady = False
         libc.mallopt(M_MMAP_MAX, DEFAULT_MMAP_MAX)
         libc.mallopt(M_MMAP_THRESHOLD, AFTER_MMAP_THRESHOLD)
         libc.mallopt(M_TRIM_THRESHOLD, AFTER_TRIM_THRESHOLD)

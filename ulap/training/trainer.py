@@ -22,7 +22,7 @@ from ulap.predictor.device import DeviceError, resolve_device
 from ulap.predictor.model import ULAP, ULAPConfig
 from ulap.training.checkpoint import CURVE_COLUMNS, TrainedMember, TrainingError
 from ulap.training.dataset import Examples, NormStats, Partition, compute_stats
-from ulap.training.heap import release_free, steady_heap
+from ulap.training.heap import mmap_blocks, release_free, steady_heap
 
 __all__ = ["CURVE_COLUMNS", "TrainConfig", "TrainingError", "check_examples", "lr_at", "masked_smooth_l1",
            "resolve_device", "train_member"]
@@ -176,7 +176,8 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
                 train_seconds = time.perf_counter() - t0
                 release_free()   # freed pages back between passes whose blocks differ in size (heap.py)
                 if len(val_rows):
-                    val_loss, macro, _ = evaluate(model, examples, val_rows, val, tc.beta, tc.eval_batch, device)
+                    with mmap_blocks():   # batch-256 blocks stay out of the training's heap (heap.py)
+                        val_loss, macro, _ = evaluate(model, examples, val_rows, val, tc.beta, tc.eval_batch, device)
                     release_free()
                 else:
                     val_loss, macro = float("nan"), float("nan")

@@ -177,3 +177,27 @@ def test_attention_dropout_keeps_no_dropped_copy_and_gives_the_same_bits(monkeyp
     attention = batch * config.heads * tokens * tokens * 4            # one float32 [B, h, n, n]
     full_layers = config.layers - 1                                   # the last computes one query token
     assert plain_bytes - fused_bytes >= full_layers * attention
+
+
+def test_mask_bits_are_the_integers_stream_whatever_the_draw_sizes():
+    """The raw PCG64 path draws the values rng.integers(-2**31, 2**31, dtype=int32) would, shifted to
+    uint32, across even and odd sizes (an odd draw leaves a half behind) and for other bit generators."""
+    from ulap.predictor.model import _uint32_bits
+
+    for make in (lambda: np.random.Generator(np.random.PCG64([3, 1])), lambda: np.random.Generator(np.random.MT19937(3))):
+        fast, ref = make(), make()
+        for n in (10, 7, 4, 6, 1, 1, 12, 2048):
+            want = ref.integers(-2 ** 31, 2 ** 31, size=n, dtype=np.int32).astype(np.int64) + 2 ** 31
+            got = _uint32_bits(fast, n)
+            assert got.dtype == np.uint32 and np.array_equal(got.astype(np.int64), want), n
+
+
+def test_dropped_is_masked_fill_bit_for_bit():
+    from ulap.predictor.model import _dropped
+
+    x = torch.tensor([1.5, -2.0, 0.0, -0.0, float("nan"), float("inf"), -3.25, 7.0] * 3)
+    dropped = torch.tensor([True, False, True, False, True, False, False, True] * 3)
+    want = (x * 1.25).masked_fill_(dropped, 0.0)
+    got = _dropped(x, dropped, 1.25)
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+    assert torch.equal(x[1], torch.tensor(-2.0))                     # the input is not written

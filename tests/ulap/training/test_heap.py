@@ -1,5 +1,7 @@
 """steady_heap keeps a training step's freed blocks for the next step (far fewer page faults) and gives
-the memory back on exit; training numerics do not depend on it. The allocator measurements run in a
+the memory back on exit; mmap_blocks lets a pass of other sizes inside it return its blocks when they
+are freed, and after it blocks of 1 MiB and more are returned when freed; training numerics do not
+depend on it. The allocator measurements run in a
 fresh interpreter, whose heap no other test has shaped."""
 import json
 import subprocess
@@ -18,7 +20,7 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="gl
 PROBE = textwrap.dedent("""
     import json, resource, numpy as np, torch
     from pipeline.memory import rss_mb
-    from ulap.training.heap import release_free, steady_heap
+    from ulap.training.heap import mmap_blocks, release_free, steady_heap
     torch.set_num_threads(1)
 
     def step_faults(steps=3):
@@ -51,6 +53,35 @@ PROBE = textwrap.dedent("""
         release_free()
         out["released_mb"] = rss_mb() - base
     out["after_exit_mb"] = rss_mb() - base
+
+    import ctypes
+
+    class Mallinfo2(ctypes.Structure):
+        _fields_ = [(f, ctypes.c_size_t) for f in
+                    "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost".split()]
+
+    libc = ctypes.CDLL(None)
+    libc.mallinfo2.restype = Mallinfo2
+
+    def beyond_free(extra_mb=100, mb=2):
+        # blocks of `mb` MB worth the heap's free bytes and `extra_mb` more, then freed: how far the heap
+        # grew (MB) and how many blocks were fresh mmaps
+        before = libc.mallinfo2()
+        blocks = [np.ones((mb << 20) // 8) for _ in range(int(before.fordblks / (mb << 20)) + extra_mb // mb)]
+        after = libc.mallinfo2()
+        del blocks
+        return {"grew_mb": (after.arena - before.arena) / 2 ** 20, "mmaps": after.hblks - before.hblks}
+
+    with steady_heap():
+        out["steady"] = beyond_free()
+        with mmap_blocks():
+            out["passing"] = beyond_free()
+        out["back_to_steady"] = beyond_free()
+    with mmap_blocks():    # outside steady_heap: changes nothing
+        pass
+    big = np.ones((64 << 20) // 8)
+    del big                # glibc would raise a dynamic threshold to this freed mmap's size (up to 32 MiB)
+    out["after_exit"] = beyond_free()
     print(json.dumps(out))
 """)
 
@@ -78,6 +109,17 @@ def test_entry_gives_back_what_was_freed_before(probe):
 
 def test_release_free_gives_the_held_pages_back_inside(probe):
     assert probe["released_mb"] < 20                 # between a training and a validation pass
+
+
+def test_a_pass_under_mmap_blocks_does_not_grow_the_heap(probe):
+    steady, passing, back = probe["steady"], probe["passing"], probe["back_to_steady"]
+    assert steady["mmaps"] == 0 and steady["grew_mb"] >= 90        # steady: every block from the heap
+    assert passing["grew_mb"] == 0 and passing["mmaps"] >= 45      # beyond the free blocks: fresh mmaps
+    assert back["mmaps"] == 0 and back["grew_mb"] >= 90            # steady again after it
+
+
+def test_after_exit_blocks_of_a_mebibyte_do_not_grow_the_heap(probe):
+    assert probe["after_exit"]["grew_mb"] == 0 and probe["after_exit"]["mmaps"] >= 45   # threshold fixed at 1 MiB
 
 
 def test_training_is_bitwise_the_same_inside():
