@@ -37,7 +37,7 @@ from pipeline.progress import Progress
 
 EXECUTORS = ("local", "ray")
 RAY_RETRIES = 3       # an item lost with its Ray worker or node is re-run this often
-RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one: ~400 MB, 2-3 s)
+RECYCLE_MB = 700.0    # a local worker above this at a stage boundary is replaced (a fresh one starts in 2-3 s)
 MEMORY_POLL_S = 0.5   # how often a map under `max_memory_mb` samples the processes' resident memory
 
 
