@@ -18,6 +18,7 @@ from ulap.predictor.device import torch_threads
 from ulap.predictor.ensemble import Ensemble
 from ulap.predictor.model import ULAPConfig
 from ulap.training.dataset import Partition, build_examples, compute_stats, member_partitions
+from ulap.training.heap import mmap_blocks
 from ulap.training.trainer import TrainConfig, train_member
 
 
@@ -66,7 +67,7 @@ def train_job(job: dict) -> dict:
     member = train_member(ex, part, model_config(job, ex), tc, progress=progress)
     out = {"member": member, "examples": len(ex), "stats": compute_stats(ex, part.train).to_dict()}
     if job.get("risk_bank"):
-        with torch_threads(tc.threads):
+        with torch_threads(tc.threads), mmap_blocks():   # its batch-256 blocks go back when freed (heap.py)
             risk, k_nn = fit_risk_bank(member, ex, part, job["tasks"])
         out["risk"] = (risk.to_arrays() if risk is not None else None, k_nn)
     return out

@@ -9,11 +9,11 @@ no faults after warmup; the numerics are untouched). On entry the heap is trimme
 building the examples freed are not carried under the training's blocks; on exit it is trimmed again
 and large blocks go back to mmap, so the memory is returned once training ends.
 
-Passes of another shape inside a training loop (validation at a larger batch) run under `mmap_blocks()`,
-and after `steady_heap()` the mmap threshold stays fixed at 1 MiB: glibc otherwise raises its threshold
-to the largest block freed (up to 32 MiB), after which a batch-256 inference pass leaves its freed blocks
-in the heap. Measured on the MT10 member's App. D risk-bank pass: peak 1,031 -> 826 MB, and 742 -> 494 MB
-resident once it ends, for ~10 % more time in that pass.
+Passes of other block sizes (validation at batch 256 inside the loop, the App. D risk-bank pass after
+it) run under `mmap_blocks()`: blocks of 1 MiB and more are fresh mmaps for the duration, returned when
+freed. Measured on the MT10 member's risk-bank pass: peak 1,031 -> 826 MB, and 742 -> 494 MB resident
+once it ends, for ~10 % more time in that pass. The 1 MiB threshold is scoped, so the rest of the
+process keeps the 32 MiB one.
 """
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ from contextlib import contextmanager
 
 # mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -3, -4
-AFTER_MMAP_THRESHOLD = 1 << 20      # fixed: blocks of 1 MiB and more are fresh mmaps, returned when freed
+AFTER_MMAP_THRESHOLD = 32 << 20     # glibc's dynamic threshold's ceiling: blocks above it mmap again
+PASS_MMAP_THRESHOLD = 1 << 20       # under mmap_blocks(): blocks of 1 MiB and more are fresh mmaps
 AFTER_TRIM_THRESHOLD = 64 << 20
 DEFAULT_MMAP_MAX = 65536
 _steady = False                     # inside steady_heap() (glibc has no getter for its parameters)
@@ -48,19 +49,22 @@ def release_free() -> None:
 
 @contextmanager
 def mmap_blocks():
-    """Inside `steady_heap()`: serve blocks of 1 MiB and more by fresh mmaps for the duration, so a pass
-    whose blocks differ in size from the training step's (validation at batch 256) neither splits the
-    training's free blocks nor leaves its own in the heap. Outside `steady_heap()`, a no-op."""
+    """Serve blocks of 1 MiB and more by fresh mmaps for the duration, so a pass whose blocks differ in
+    size from a training step's neither splits the steady heap's free blocks nor grows the heap, and its
+    blocks go back to the system when freed. Afterwards: inside `steady_heap()` every block comes from
+    the heap again; outside it the threshold is the 32 MiB that `steady_heap()` leaves on exit."""
     libc = _libc()
-    if libc is None or not _steady:
+    if libc is None:
         yield
         return
     libc.mallopt(M_MMAP_MAX, DEFAULT_MMAP_MAX)
-    libc.mallopt(M_MMAP_THRESHOLD, AFTER_MMAP_THRESHOLD)
+    libc.mallopt(M_MMAP_THRESHOLD, PASS_MMAP_THRESHOLD)
     try:
         yield
     finally:
-        libc.mallopt(M_MMAP_MAX, 0)
+        libc.mallopt(M_MMAP_THRESHOLD, AFTER_MMAP_THRESHOLD)
+        if _steady:
+            libc.mallopt(M_MMAP_MAX, 0)
 
 
 @contextmanager

@@ -1,7 +1,7 @@
 """steady_heap keeps a training step's freed blocks for the next step (far fewer page faults) and gives
-the memory back on exit; mmap_blocks lets a pass of other sizes inside it return its blocks when they
-are freed, and after it blocks of 1 MiB and more are returned when freed; training numerics do not
-depend on it. The allocator measurements run in a
+the memory back on exit; under mmap_blocks a pass of other block sizes takes fresh mmaps instead of
+growing the heap, inside it or after it, and only for its duration; training numerics do not depend
+on it. The allocator measurements run in a
 fresh interpreter, whose heap no other test has shaped."""
 import json
 import subprocess
@@ -77,10 +77,10 @@ PROBE = textwrap.dedent("""
         with mmap_blocks():
             out["passing"] = beyond_free()
         out["back_to_steady"] = beyond_free()
-    with mmap_blocks():    # outside steady_heap: changes nothing
-        pass
     big = np.ones((64 << 20) // 8)
-    del big                # glibc would raise a dynamic threshold to this freed mmap's size (up to 32 MiB)
+    del big                # glibc raises a dynamic threshold to a freed mmap's size (up to 32 MiB)
+    with mmap_blocks():    # outside steady_heap: the risk-bank pass after training
+        out["after_exit_passing"] = beyond_free()
     out["after_exit"] = beyond_free()
     print(json.dumps(out))
 """)
@@ -118,8 +118,10 @@ def test_a_pass_under_mmap_blocks_does_not_grow_the_heap(probe):
     assert back["mmaps"] == 0 and back["grew_mb"] >= 90            # steady again after it
 
 
-def test_after_exit_blocks_of_a_mebibyte_do_not_grow_the_heap(probe):
-    assert probe["after_exit"]["grew_mb"] == 0 and probe["after_exit"]["mmaps"] >= 45   # threshold fixed at 1 MiB
+def test_mmap_blocks_after_exit_is_scoped(probe):
+    passing, after = probe["after_exit_passing"], probe["after_exit"]
+    assert passing["grew_mb"] == 0 and passing["mmaps"] >= 45      # 2 MiB blocks: fresh mmaps under it
+    assert after["mmaps"] == 0 and after["grew_mb"] >= 90          # then from the heap again (32 MiB)
 
 
 def test_training_is_bitwise_the_same_inside():
