@@ -109,54 +109,57 @@ class ULAPConfig:
             raise ModelConfigError(f"{where}: {exc}") from None
 
 
-def _dropped(x: torch.Tensor, dropped: torch.Tensor, scale: float) -> torch.Tensor:
-    """x * scale with zeros where `dropped`: the same bits as (x * scale).masked_fill_(dropped, 0), in
-    ~1/3 of its time here (torch's CPU masked_fill_ is the slower kernel)."""
-    return torch.where(dropped, 0.0, x).mul_(scale)
+def _dropped(x: torch.Tensor, index: np.ndarray, scale: float) -> torch.Tensor:
+    """x * scale with zeros at the flat row-major positions `index`: the same bits as
+    (x * scale).masked_fill_(dropped, 0) for the boolean mask with those positions set, in about half the
+    time of torch.where here (a vectorized multiply, then a scatter of zeros over the dropped ~15 %)."""
+    out = torch.empty(x.shape, dtype=x.dtype)
+    torch.mul(x, scale, out=out)
+    out.numpy().reshape(-1)[index] = 0
+    return out
 
 
 class _Drop(torch.autograd.Function):
-    """Inverted dropout with a given boolean `dropped` mask: x * scale, zero where dropped. Only the
-    1-byte mask is kept for the backward pass (a float mask would hold 4 bytes per activation)."""
+    """Inverted dropout at the given dropped positions (`index`, flat, int32): x * scale, zero there.
+    Only the positions are kept for the backward pass: ~0.6 bytes per activation at p = 0.15, where a
+    boolean mask would hold 1 and a float mask 4."""
 
     @staticmethod
-    def forward(ctx, x, dropped, scale: float):
-        ctx.save_for_backward(dropped)
-        ctx.scale = scale
-        return _dropped(x, dropped, scale)
+    def forward(ctx, x, index, scale: float):
+        ctx.index, ctx.scale = index, scale
+        return _dropped(x, index, scale)
 
     @staticmethod
     def backward(ctx, grad):
-        (dropped,) = ctx.saved_tensors
-        return _dropped(grad, dropped, ctx.scale), None, None
+        return _dropped(grad, ctx.index, ctx.scale), None, None
 
 
 class _DropAttend(torch.autograd.Function):
-    """drop(p) @ v for attention probabilities p [B, h, n, m] and values v [B, h, m, d], with a given
-    boolean `dropped` mask. The backward pass keeps p (softmax's backward keeps it anyway), the 1-byte
-    mask and v, and recomputes the dropped probabilities, instead of keeping them: 41 MB less per layer
-    at batch 96 with 116 tokens and 8 heads, for ~3 % more time per training step here. The products are the batched matrix products that
-    torch.matmul and its autograd compute, in the same layout, so the numbers are the same bit for bit
-    (tests/ulap/predictor/test_model.py)."""
+    """drop(p) @ v for attention probabilities p [B, h, n, m] and values v [B, h, m, d], with given
+    dropped positions. The backward pass keeps p (softmax's backward keeps it anyway), the positions and
+    v, and recomputes the dropped probabilities, instead of keeping them: 41 MB less per layer at batch
+    96 with 116 tokens and 8 heads, for ~3 % more time per training step here. The products are the
+    batched matrix products that torch.matmul and its autograd compute, in the same layout, so the
+    numbers are the same bit for bit (tests/ulap/predictor/test_model.py)."""
 
     @staticmethod
-    def forward(ctx, p, dropped, scale: float, v):
+    def forward(ctx, p, index, scale: float, v):
         b, h, n, m = p.shape
         v3 = v.reshape(b * h, m, v.shape[-1])
-        ctx.save_for_backward(p, dropped, v3)
-        ctx.scale = scale
-        dropped_p = _dropped(p, dropped, scale).reshape(b * h, n, m)
+        ctx.save_for_backward(p, v3)
+        ctx.index, ctx.scale = index, scale
+        dropped_p = _dropped(p, index, scale).reshape(b * h, n, m)
         return dropped_p.bmm(v3).view(b, h, n, v.shape[-1])
 
     @staticmethod
     def backward(ctx, grad):
-        p, dropped, v3 = ctx.saved_tensors
+        p, v3 = ctx.saved_tensors
         b, h, n, m = p.shape
-        dropped_p = _dropped(p, dropped, ctx.scale).reshape(b * h, n, m)
+        dropped_p = _dropped(p, ctx.index, ctx.scale).reshape(b * h, n, m)
         g3 = grad.reshape(b * h, n, grad.shape[-1])
         grad_p = g3.bmm(v3.transpose(1, 2)).view(b, h, n, m)
         grad_v = dropped_p.transpose(1, 2).bmm(g3).view(b, h, m, grad.shape[-1])
-        return _dropped(grad_p, dropped, ctx.scale), None, None, grad_v
+        return _dropped(grad_p, ctx.index, ctx.scale), None, None, grad_v
 
 
 def _uint32_bits(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -164,10 +167,30 @@ def _uint32_bits(rng: np.random.Generator, n: int) -> np.ndarray:
     for PCG64 the low then the high half of each 64-bit output, read straight from the bit generator
     (~40 % less time than through `integers`); the same stream, so the same masks. Other bit
     generators, an odd n or a half left over from an odd draw go through `integers`."""
-    bg = rng.bit_generator
-    if isinstance(bg, np.random.PCG64) and n % 2 == 0 and not bg.state["has_uint32"]:
-        return bg.random_raw(n // 2).view(np.uint32)
+    if _raw_pcg64(rng, n):
+        return rng.bit_generator.random_raw(n // 2).view(np.uint32)
     return rng.integers(-2 ** 31, 2 ** 31, size=n, dtype=np.int32).view(np.uint32) ^ np.uint32(2 ** 31)
+
+
+def _raw_pcg64(rng: np.random.Generator, n: int) -> bool:
+    bg = rng.bit_generator
+    return isinstance(bg, np.random.PCG64) and n % 2 == 0 and not bg.state["has_uint32"]
+
+
+_MASK_CHUNK = 1 << 17   # 64-bit outputs per draw: a 1 MiB temporary instead of one of 4n bytes
+
+
+def _dropped_index(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    """The flat positions, increasing, where _uint32_bits(rng, n) < k (the dropped ones), drawn a chunk
+    at a time so that the 4n-byte draw is never held whole: the same stream, so the same mask."""
+    dtype = np.int32 if n < 2 ** 31 else np.int64
+    if not _raw_pcg64(rng, n):
+        return np.flatnonzero(_uint32_bits(rng, n) < np.uint32(k)).astype(dtype)
+    bg, threshold, parts = rng.bit_generator, np.uint32(k), []
+    for start in range(0, n // 2, _MASK_CHUNK):
+        hits = np.flatnonzero(bg.random_raw(min(_MASK_CHUNK, n // 2 - start)).view(np.uint32) < threshold)
+        parts.append((hits + 2 * start).astype(dtype))
+    return np.concatenate(parts) if parts else np.zeros(0, dtype)
 
 
 class Dropping(nn.Module):
@@ -180,11 +203,11 @@ class Dropping(nn.Module):
         self.p = float(p)
         self.rng: np.random.Generator | None = None
 
-    def _mask(self, shape) -> tuple[torch.Tensor, float]:
-        """(dropped, scale): a boolean mask drawn from `rng` and the inverted-dropout scale."""
+    def _mask(self, shape) -> tuple[np.ndarray, float]:
+        """(dropped positions, scale): the flat positions a mask drawn from `rng` drops, and the
+        inverted-dropout scale."""
         k = round(self.p * 2 ** 32)
-        return torch.from_numpy(_uint32_bits(self.rng, math.prod(shape)).reshape(shape) < np.uint32(k)), \
-            1.0 / (1.0 - k / 2 ** 32)
+        return _dropped_index(self.rng, math.prod(shape), k), 1.0 / (1.0 - k / 2 ** 32)
 
     def drop(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.p == 0.0:

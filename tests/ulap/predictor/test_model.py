@@ -192,12 +192,36 @@ def test_mask_bits_are_the_integers_stream_whatever_the_draw_sizes():
             assert got.dtype == np.uint32 and np.array_equal(got.astype(np.int64), want), n
 
 
+def test_chunked_drop_positions_are_the_whole_draw_across_chunk_boundaries(monkeypatch):
+    """_dropped_index draws its positions a chunk at a time: the positions of the mask that thresholds
+    one whole draw, at sizes below, at and across the chunk, odd sizes (through `integers`) and other
+    bit generators, and it leaves the generator where the whole draw would."""
+    from ulap.predictor import model
+
+    monkeypatch.setattr(model, "_MASK_CHUNK", 4)
+    k = round(0.15 * 2 ** 32)
+    for make in (lambda: np.random.Generator(np.random.PCG64([5, 2])), lambda: np.random.Generator(np.random.MT19937(5))):
+        fast, ref = make(), make()
+        for n in (2, 8, 10, 16, 7, 18, 1, 4096):
+            got = model._dropped_index(fast, n, k)
+            want = np.flatnonzero(model._uint32_bits(ref, n) < np.uint32(k))
+            assert got.dtype == np.int32 and np.array_equal(got, want), n
+        assert fast.integers(2 ** 62) == ref.integers(2 ** 62)
+
+
 def test_dropped_is_masked_fill_bit_for_bit():
+    """Zeros scattered at the dropped positions after the multiply give the bits masked_fill_ gives,
+    NaN, inf and -0 included, in row-major order whatever the input's layout."""
     from ulap.predictor.model import _dropped
 
     x = torch.tensor([1.5, -2.0, 0.0, -0.0, float("nan"), float("inf"), -3.25, 7.0] * 3)
     dropped = torch.tensor([True, False, True, False, True, False, False, True] * 3)
     want = (x * 1.25).masked_fill_(dropped, 0.0)
-    got = _dropped(x, dropped, 1.25)
+    got = _dropped(x, np.flatnonzero(dropped.numpy()).astype(np.int32), 1.25)
     assert torch.equal(got.view(torch.int32), want.view(torch.int32))
     assert torch.equal(x[1], torch.tensor(-2.0))                     # the input is not written
+    t = x.reshape(4, 6).t()                                          # not contiguous: [6, 4], strides (1, 6)
+    mask = dropped.reshape(6, 4)
+    got = _dropped(t, np.flatnonzero(mask.numpy()).astype(np.int32), 1.25)
+    assert got.shape == t.shape
+    assert torch.equal(got.view(torch.int32), (t * 1.25).masked_fill_(mask, 0.0).view(torch.int32))
