@@ -12,7 +12,11 @@ features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member 
   GEMM rate measured here on the model's own shapes (the CPU's practical peak);
 - bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU.
 
-    .venv/bin/python bench/bench_train.py [--steps 8] [--out results.json]
+The variants run in alternating blocks of steps (previous, current, without dropout, then the GEMM
+rates; `--rounds` times), and each figure is the median over its blocks' steps: this machine's speed
+drifts by +-15 % within minutes, and a variant timed alone would carry the drift into the ratio.
+
+    .venv/bin/python bench/bench_train.py [--rounds 4] [--steps 3] [--out results.json]
 """
 from __future__ import annotations
 
@@ -81,35 +85,60 @@ def previous_implementation():
         Dropping.drop, Dropping.drop_attend = saved
 
 
-def step_times(c: ULAPConfig, steps: int, previous: bool = False) -> dict:
-    with previous_implementation() if previous else steady_heap():
-        return _step_times(c, steps)
+class _Steps:
+    """One variant's model, optimizer and batch, trained a block of steps at a time; the seconds of each
+    step's forward, backward and optimizer parts are collected across blocks."""
 
+    def __init__(self, c: ULAPConfig, previous: bool = False):
+        torch.manual_seed(0)
+        self.model = ULAP(c)
+        self.model.set_dropout_rng(np.random.Generator(np.random.PCG64([0, 1])))
+        self.model.train()
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=6e-4, weight_decay=0.05)
+        self.data = batch()
+        self.previous, self.parts, self.steps, self.loss = previous, [], 0, float("nan")
 
-def _step_times(c: ULAPConfig, steps: int) -> dict:
-    torch.manual_seed(0)
-    model = ULAP(c)
-    model.set_dropout_rng(np.random.Generator(np.random.PCG64([0, 1])))
-    model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=6e-4, weight_decay=0.05)
-    feats, prop, hist, task, target, mask = batch()
-    parts = []
-    for i in range(steps + 2):
+    def block(self, steps: int) -> None:
+        """One warm-up step (a block's first step pays for the heap it enters), then `steps` timed."""
+        with previous_implementation() if self.previous else steady_heap():
+            for i in range(steps + 1):
+                self._step(timed=i > 0)
+
+    def _step(self, timed: bool) -> None:
+        feats, prop, hist, task, target, mask = self.data
         t0 = time.perf_counter()
-        pred, _ = model(feats, prop, hist, task)
+        pred, _ = self.model(feats, prop, hist, task)
         loss = masked_smooth_l1(pred, target, mask, 1.0)
         t1 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
         t2 = time.perf_counter()
-        opt.step()
+        self.opt.step()
         t3 = time.perf_counter()
-        if i >= 2:   # two warm-up steps
-            parts.append((t1 - t0, t2 - t1, t3 - t2))
-    fwd, bwd, optim = (float(np.median([p[k] for p in parts])) for k in range(3))
-    total = fwd + bwd + optim
-    return {"samples_per_s": round(B / total, 1), "step_ms": round(total * 1e3, 1), "last_loss": float(loss),
-            "forward_ms": round(fwd * 1e3, 1), "backward_ms": round(bwd * 1e3, 1), "optimizer_ms": round(optim * 1e3, 1)}
+        self.steps, self.loss = self.steps + 1, float(loss)
+        if timed:
+            self.parts.append((t1 - t0, t2 - t1, t3 - t2))
+
+    def summary(self) -> dict:
+        fwd, bwd, optim = (float(np.median([p[k] for p in self.parts])) for k in range(3))
+        total = fwd + bwd + optim
+        return {"samples_per_s": round(B / total, 1), "step_ms": round(total * 1e3, 1), "last_loss": self.loss,
+                "steps": self.steps, "forward_ms": round(fwd * 1e3, 1), "backward_ms": round(bwd * 1e3, 1),
+                "optimizer_ms": round(optim * 1e3, 1)}
+
+
+def interleaved(variants: dict[str, tuple[ULAPConfig, bool]], rounds: int, steps: int, between=None) -> dict:
+    """The variants' steps in alternating blocks (`rounds` blocks of `steps` each), so that a machine
+    whose speed drifts during the run slows them alike; per-step medians over all blocks. `between`
+    runs after each round (the GEMM rates are measured there)."""
+    runners = {name: _Steps(c, previous) for name, (c, previous) in variants.items()}
+    for r in range(rounds):
+        for name, runner in runners.items():
+            runner.block(steps)
+            print(f"[bench_train] round {r + 1}/{rounds}: {name} done", file=sys.stderr, flush=True)
+        if between is not None:
+            between()
+    return {name: runner.summary() for name, runner in runners.items()}
 
 
 def count_flops(c: ULAPConfig) -> float:
@@ -136,24 +165,33 @@ def gemm_rate(m: int, k: int, n: int, dtype=torch.float32, reps: int = 10) -> fl
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=8, help="timed training steps per measurement")
+    ap.add_argument("--steps", type=int, default=3, help="timed training steps per block")
+    ap.add_argument("--rounds", type=int, default=4, help="blocks per variant, interleaved")
     ap.add_argument("--out", type=Path, default=None, help="write the results JSON here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     tokens = B * (2 * 49 + 16 + 2)   # visual + action-history + proprio/aggregation tokens of a batch
     shapes = {"qkv": (tokens, 192, 576), "ffn_in": (tokens, 192, 768), "ffn_out": (tokens, 768, 192),
               "visual_proj": (B * 98, 320, 192)}
-    fp32 = {name: round(gemm_rate(*s), 1) for name, s in shapes.items()}
+    rates = {name: [] for name in shapes}
+
+    def measure_gemms():
+        for name, s in shapes.items():
+            rates[name].append(gemm_rate(*s))
+
+    # the previous implementation first in each round: glibc's thresholds as a fresh worker has them
+    steps = interleaved({"previous": (config(), True), "current": (config(), False),
+                         "without_dropout": (config(dropout=0.0), False)}, args.rounds, args.steps, measure_gemms)
+    previous, train, no_dropout = steps["previous"], steps["current"], steps["without_dropout"]
+    fp32 = {name: round(float(np.median(r)), 1) for name, r in rates.items()}
     bf16 = {name: round(gemm_rate(*s, dtype=torch.bfloat16, reps=2), 1) for name, s in shapes.items()}
     peak = max(fp32.values())
-    previous = step_times(config(), args.steps, previous=True)   # first: glibc's thresholds as a fresh worker has them
-    train = step_times(config(), args.steps)
-    no_dropout = step_times(config(dropout=0.0), args.steps)
     fwd_flops = count_flops(config())
     step_flops = 3 * fwd_flops   # backward ~ 2x forward (input and weight gradients)
     achieved = train["samples_per_s"] * step_flops / 1e9
     result = {
         "threads": 1, "batch": B, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "rounds": args.rounds, "steps_per_round": args.steps,
         "gemm_gflops_fp32": fp32, "gemm_gflops_bf16": bf16,
         "bf16_over_fp32": round(float(np.mean([bf16[k] / fp32[k] for k in fp32])), 3),
         "forward_mflop_per_sample": round(fwd_flops / 1e6, 1),
