@@ -10,7 +10,9 @@ features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member 
   same numbers) and the same step without dropout (what the seeded dropout masks cost now);
 - the model's FLOPs per sample (counted from its matrix products) and the fraction of the float32
   GEMM rate measured here on the model's own shapes (the CPU's practical peak);
-- bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU.
+- bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU;
+- the time the step spends inside its GEMMs, measured in the step (profiler), against the step time
+  that 2x the previous implementation's rate allows: above 1, the GEMMs alone take longer than that.
 
 The variants run in alternating blocks of steps (previous, current, without dropout, then the GEMM
 rates; `--rounds` times), and each figure is the median over its blocks' steps: this machine's speed
@@ -141,6 +143,29 @@ def interleaved(variants: dict[str, tuple[ULAPConfig, bool]], rounds: int, steps
     return {name: runner.summary() for name, runner in runners.items()}
 
 
+GEMM_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
+def gemm_time_in_step(c: ULAPConfig, steps: int = 2) -> dict:
+    """The seconds the current step spends inside its matrix products, measured in the step itself
+    (torch's profiler, the self time of the GEMM ops), beside the profiled step's wall time: unlike the
+    isolated GEMM rates, this carries the step's own cache state and transposed operands."""
+    from torch.profiler import ProfilerActivity, profile
+
+    runner = _Steps(c)
+    runner.block(1)
+    with steady_heap():
+        runner._step(timed=False)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                runner._step(timed=False)
+            wall = (time.perf_counter() - t0) / steps
+    gemm = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in GEMM_OPS) / 1e6 / steps
+    return {"gemm_ms": round(gemm * 1e3, 1), "profiled_step_ms": round(wall * 1e3, 1),
+            "gemm_share": round(gemm / wall, 3)}
+
+
 def count_flops(c: ULAPConfig) -> float:
     """Forward FLOPs per sample from the matrix products (linear layers and attention), via the
     profiler's FLOP counter on one eval-mode pass."""
@@ -187,6 +212,8 @@ def main(argv=None) -> int:
     bf16 = {name: round(gemm_rate(*s, dtype=torch.bfloat16, reps=2), 1) for name, s in shapes.items()}
     peak = max(fp32.values())
     fwd_flops = count_flops(config())
+    in_step = gemm_time_in_step(config())
+    two_x_ms = 1e3 * B / (2 * previous["samples_per_s"])   # the step time 2x the previous rate allows
     step_flops = 3 * fwd_flops   # backward ~ 2x forward (input and weight gradients)
     achieved = train["samples_per_s"] * step_flops / 1e9
     result = {
@@ -202,6 +229,9 @@ def main(argv=None) -> int:
         "achieved_gflops": round(achieved, 1), "fraction_of_gemm_peak": round(achieved / peak, 3),
         "gemm_bound_samples_per_s": round(peak * 1e9 / step_flops, 1),
         "dropout_share_of_step": round(1 - no_dropout["step_ms"] / train["step_ms"], 3),
+        "gemm_in_step": in_step,
+        "step_ms_at_2x_previous": round(two_x_ms, 1),
+        "gemm_ms_over_2x_step": round(in_step["gemm_ms"] / two_x_ms, 3),
     }
     text = json.dumps(result, indent=2)
     if args.out:
