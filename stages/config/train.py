@@ -18,6 +18,9 @@ class Train(Section):
     epochs: int = Field(120, ge=1)                      # paper: 120
     warmup_epochs: int = Field(8, ge=0)                 # paper: 8
     batch_size: int = Field(96, ge=1)
+    # None: each batch's forward and backward in one pass (paper App. B); N: gradients accumulated over
+    # passes of at most N samples, the same loss up to float rounding with 1/(batch/N) of the activations
+    micro_batch: int | None = Field(None, ge=1)
     lr: float = Field(6e-4, gt=0)
     weight_decay: float = Field(0.05, ge=0)
     seed: int = 0

@@ -57,7 +57,8 @@ def train_job(job: dict) -> dict:
     ex = examples_for(job)
     part = Partition.from_dict(job["partition"])
     tc = TrainConfig(epochs=job["epochs"], warmup_epochs=job["warmup_epochs"], batch_size=job["batch_size"],
-                     lr=job["lr"], weight_decay=job["weight_decay"], seed=job["seed"], threads=job["threads"])
+                     lr=job["lr"], weight_decay=job["weight_decay"], seed=job["seed"], threads=job["threads"],
+                     micro_batch=job.get("micro_batch"))
 
     def progress(row):
         print(f"[train: member {job['member']}] epoch {row['epoch']}/{row['epochs']} loss {row['train_loss']:.4f} "

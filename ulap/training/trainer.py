@@ -40,6 +40,8 @@ class TrainConfig:
     threads: int = 2
     device: str = "auto"                 # "auto": CUDA when torch.cuda.is_available(), else CPU; or "cpu" / "cuda[:N]"
     eval_batch: int = 256
+    micro_batch: int | None = None       # None: each batch in one pass; else gradients accumulated over
+                                         # passes of at most this many samples (the same loss, less memory)
 
     def resolved_warmup(self) -> float:
         return self.epochs * 8 / 120 if self.warmup_epochs is None else float(self.warmup_epochs)
@@ -114,6 +116,36 @@ def evaluate(model: ULAP, examples: Examples, rows: np.ndarray, data: dict, beta
     return loss_sum / max(n_valid, 1.0), macro, per_task
 
 
+def _batch_backward(model: ULAP, feats: torch.Tensor, train: dict, sl: np.ndarray, tc: TrainConfig, device: str,
+                    use_bf16: bool) -> torch.Tensor:
+    """The batch's loss (masked Smooth-L1 over all its valid action entries), its gradients accumulated
+    into the parameters. With tc.micro_batch below the batch, the forward and backward passes run over
+    slices of at most that many samples, each slice's summed loss divided by the whole batch's count:
+    the same loss and gradients up to float rounding, with activations held for one slice at a time
+    (the dropout masks are drawn per slice, so the numbers differ from one pass)."""
+
+    def forward(part):
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+            pred, _ = model(feats[part], train["proprio"][sl[part]].to(device), train["history"][sl[part]].to(device),
+                            train["task"][sl[part]].to(device))
+        return pred.float()
+
+    target, mask = train["target"][sl].to(device), train["mask"][sl].to(device)
+    if tc.micro_batch is None or tc.micro_batch >= len(sl):
+        loss = masked_smooth_l1(forward(slice(None)), target, mask, tc.beta)
+        loss.backward()
+        return loss
+    count = (mask.sum() * target.shape[-1]).clamp_min(1)
+    total = torch.zeros(())
+    for i in range(0, len(sl), tc.micro_batch):
+        part = slice(i, i + tc.micro_batch)
+        per = F.smooth_l1_loss(forward(part), target[part], reduction="none", beta=tc.beta) * mask[part].unsqueeze(-1)
+        loss = per.sum() / count
+        loss.backward()
+        total += loss.detach()
+    return total
+
+
 def _train_epoch(model: ULAP, opt, examples: Examples, train_rows: np.ndarray, train: dict, perm: np.ndarray,
                  lrs: list[float], tc: TrainConfig, device: str, use_bf16: bool) -> tuple[float, int]:
     """One pass over the training rows in the order `perm`, batch b at learning rate lrs[b] (App. B:
@@ -124,16 +156,21 @@ def _train_epoch(model: ULAP, opt, examples: Examples, train_rows: np.ndarray, t
         for group in opt.param_groups:
             group["lr"] = lr
         feats = torch.from_numpy(examples.features[train_rows[sl]]).to(device).float()
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-            pred, _ = model(feats, train["proprio"][sl].to(device), train["history"][sl].to(device),
-                            train["task"][sl].to(device))
-        loss = masked_smooth_l1(pred.float(), train["target"][sl].to(device), train["mask"][sl].to(device), tc.beta)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss = _batch_backward(model, feats, train, sl, tc, device, use_bf16)
         opt.step()
         loss_sum += loss.item() * len(sl)
         seen += len(sl)
     return loss_sum, seen
+
+
+def _recorded(tc: TrainConfig, device: str) -> dict:
+    """The member's train_config: every field and the device used; micro_batch only when set, so a
+    member trained in one pass per batch keeps the bytes it had before the option existed."""
+    out = {**asdict(tc), "device": device}
+    if out["micro_batch"] is None:
+        del out["micro_batch"]
+    return out
 
 
 def train_member(examples: Examples, partition: Partition, model_config: ULAPConfig,
@@ -144,6 +181,8 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
     check_examples(examples, c)
     if tc.epochs < 1 or tc.batch_size < 1:
         raise TrainingError(f"epochs and batch_size must be >= 1, got {tc.epochs}, {tc.batch_size}")
+    if tc.micro_batch is not None and tc.micro_batch < 1:
+        raise TrainingError(f"micro_batch must be >= 1 or None, got {tc.micro_batch}")
     stats = compute_stats(examples, partition.train)      # training partition only (App. B)
     train_rows, val_rows = examples.rows(partition.train), examples.rows(partition.val)
     train, val = _standardize(examples, train_rows, stats), _standardize(examples, val_rows, stats)
@@ -197,4 +236,4 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
         best_epoch = tc.epochs
         best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     return TrainedMember(config=c, stats=stats, state_dict=best_state, curves=curves, selected_epoch=best_epoch,
-                         partition=partition, train_config={**asdict(tc), "device": device})  # the device used
+                         partition=partition, train_config=_recorded(tc, device))

@@ -211,3 +211,39 @@ def test_feature_width_mismatch_in_training(data):
     wide = ULAPConfig(**{**CFG.to_dict(), "feature_dim": 1280})
     with pytest.raises(TrainingError, match="feature width mismatch"):
         train_member(ex, part, wide, TrainConfig(epochs=1))
+
+
+def test_micro_batches_accumulate_the_batch_gradient(data):
+    """Without dropout, slices of 3 and of 1 give the one-pass batch's loss and gradients up to float
+    rounding; a slice as large as the batch is the one-pass path itself, bit for bit."""
+    from ulap.training.trainer import _batch_backward
+
+    ex, part = data
+    rows = ex.rows(part.train)[:10]
+    train = _standardize(ex, rows, compute_stats(ex, part.train))
+    feats = torch.from_numpy(ex.features[rows]).float()
+    sl = np.arange(len(rows))
+    model = ULAP(ULAPConfig(horizon=H, action_dim=7, proprio_dim=8, num_views=2, grid=1, num_tasks=2, dropout=0.0))
+
+    def run(micro):
+        model.zero_grad(set_to_none=True)
+        loss = _batch_backward(model, feats, train, sl, TrainConfig(micro_batch=micro), "cpu", False)
+        return loss.item(), [p.grad.clone() for p in model.parameters()]
+
+    whole, grads = run(None)
+    same_loss, same_grads = run(len(rows))
+    assert same_loss == whole and all(torch.equal(a, b) for a, b in zip(same_grads, grads))
+    for micro in (3, 1):
+        loss, parts = run(micro)
+        assert loss == pytest.approx(whole, rel=1e-6)
+        assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-7) for a, b in zip(parts, grads)), micro
+
+
+def test_micro_batch_is_recorded_only_when_set(data):
+    ex, part = data
+    one_pass = train_member(ex, part, CFG, TrainConfig(epochs=1, batch_size=32, seed=3, threads=1))
+    sliced = train_member(ex, part, CFG, TrainConfig(epochs=1, batch_size=32, seed=3, threads=1, micro_batch=8))
+    assert "micro_batch" not in one_pass.train_config and sliced.train_config["micro_batch"] == 8
+    assert np.isfinite(sliced.curves[0]["val_macro_rmse"])
+    with pytest.raises(TrainingError, match="micro_batch must be >= 1"):
+        train_member(ex, part, CFG, TrainConfig(epochs=1, micro_batch=0))
