@@ -136,7 +136,7 @@ def _batch_backward(model: ULAP, feats: torch.Tensor, train: dict, sl: np.ndarra
         loss.backward()
         return loss
     count = (mask.sum() * target.shape[-1]).clamp_min(1)
-    total = torch.zeros(())
+    total = torch.zeros((), device=count.device)
     for i in range(0, len(sl), tc.micro_batch):
         part = slice(i, i + tc.micro_batch)
         per = F.smooth_l1_loss(forward(part), target[part], reduction="none", beta=tc.beta) * mask[part].unsqueeze(-1)
