@@ -314,14 +314,15 @@ def test_workers_chain(tmp_path, bench, task, da, dp, episodes):
         rows.append({"task": task, "init_id": row["init_id"], "file": f"{index}.safetensors"})
 
     job = {"feature_dir": str(tmp_path), "rows": rows, "tasks": [task], "horizon": 16, "stride": 4, "grid": 7,
-           "epochs": 1, "warmup_epochs": 0, "batch_size": 16, "lr": 6e-4, "weight_decay": 0.05, "seed": 0,
-           "threads": 1}
+           "epochs": 1, "warmup_epochs": 0, "batch_size": 16, "micro_batch": 5, "lr": 6e-4, "weight_decay": 0.05,
+           "seed": 0, "threads": 1}
     ex = examples_for(job)
     cfg = model_config(job, ex)
     assert (cfg.action_dim, cfg.proprio_dim, cfg.num_views, cfg.feature_dim) == (da, dp, 2, 192)
     ids = [r["init_id"] for r in rows]
     trained = train_job(dict(job, member=0, partition={"train": ids[:1], "val": ids[1:], "test": []}))
     assert trained["member"].config == cfg and trained["examples"] == len(ex)
+    assert trained["member"].train_config["micro_batch"] == 5        # [train] micro_batch reaches the trainer
 
     rec = make_initial_states(bench, task, "eval", 1, 11)[0]
     rec = dict(rec, state=[float(x) for x in rec["state"]])   # as the audit stage writes it
