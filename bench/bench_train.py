@@ -104,9 +104,9 @@ class _Steps:
         """One warm-up step (a block's first step pays for the heap it enters), then `steps` timed."""
         with previous_implementation() if self.previous else steady_heap():
             for i in range(steps + 1):
-                self._step(timed=i > 0)
+                self.step(timed=i > 0)
 
-    def _step(self, timed: bool) -> None:
+    def step(self, timed: bool) -> None:
         feats, prop, hist, task, target, mask = self.data
         t0 = time.perf_counter()
         pred, _ = self.model(feats, prop, hist, task)
@@ -153,13 +153,12 @@ def gemm_time_in_step(c: ULAPConfig, steps: int = 2) -> dict:
     from torch.profiler import ProfilerActivity, profile
 
     runner = _Steps(c)
-    runner.block(1)
     with steady_heap():
-        runner._step(timed=False)
+        runner.step(timed=False)   # warm-up
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             t0 = time.perf_counter()
             for _ in range(steps):
-                runner._step(timed=False)
+                runner.step(timed=False)
             wall = (time.perf_counter() - t0) / steps
     gemm = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in GEMM_OPS) / 1e6 / steps
     return {"gemm_ms": round(gemm * 1e3, 1), "profiled_step_ms": round(wall * 1e3, 1),

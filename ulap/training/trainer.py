@@ -76,9 +76,12 @@ def _standardize(examples: Examples, rows: np.ndarray, stats: NormStats) -> dict
     }
 
 
+def _smooth_l1_sum(pred, target, mask, beta: float) -> torch.Tensor:
+    return (F.smooth_l1_loss(pred, target, reduction="none", beta=beta) * mask.unsqueeze(-1)).sum()
+
+
 def masked_smooth_l1(pred, target, mask, beta: float) -> torch.Tensor:
-    per = F.smooth_l1_loss(pred, target, reduction="none", beta=beta) * mask.unsqueeze(-1)
-    return per.sum() / (mask.sum() * pred.shape[-1]).clamp_min(1)
+    return _smooth_l1_sum(pred, target, mask, beta) / (mask.sum() * pred.shape[-1]).clamp_min(1)
 
 
 def lr_at(step: int, total_steps: int, warmup_steps: int, lr: float) -> float:
@@ -139,8 +142,7 @@ def _batch_backward(model: ULAP, feats: torch.Tensor, train: dict, sl: np.ndarra
     total = torch.zeros((), device=count.device)
     for i in range(0, len(sl), tc.micro_batch):
         part = slice(i, i + tc.micro_batch)
-        per = F.smooth_l1_loss(forward(part), target[part], reduction="none", beta=tc.beta) * mask[part].unsqueeze(-1)
-        loss = per.sum() / count
+        loss = _smooth_l1_sum(forward(part), target[part], mask[part], tc.beta) / count
         loss.backward()
         total += loss.detach()
     return total
