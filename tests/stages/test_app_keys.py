@@ -66,17 +66,18 @@ def test_renderer_choice_enters_keys(app):
 
 def test_ablation_variants_change_only_the_stages_they_reach(app):
     e = Engine(app, app.load_manifest("ablations"))
-    assert list(e.manifest.variants) == ["no_state_mlp", "no_history", "grid_1", "grid_14", "lite2", "epochs_30",
-                                         "epochs_120"]
+    assert list(e.manifest.variants) == ["no_state_mlp", "no_history", "grid_1", "grid_14", "lite2", "epochs_13",
+                                         "epochs_30", "epochs_120"]
     changed = {v: [s for s in app.order if not app.stage(s).gathers and e.params(f"{s}:{v}") != e.params(s)]
                for v in e.manifest.variants}
     # parameters only (upstream artifacts then carry the change on: train:grid_14 reads encode:grid_14)
-    assert changed["no_state_mlp"] == changed["no_history"] == changed["epochs_30"] == changed["epochs_120"] == ["train"]
+    assert changed["no_state_mlp"] == changed["no_history"] == changed["epochs_13"] == changed["epochs_30"] == changed["epochs_120"] \
+        == ["train"]
     assert changed["grid_14"] == ["encode", "train", "evaluate", "costs"]
     assert changed["lite2"] == ["encode", "train", "evaluate", "costs"]
     assert e.params("train:no_state_mlp")["train"]["model"] == {"state_mlp": False, "history": True}
     # the training-budget sweep keeps the paper's warmup proportion, 8 of 120 epochs
-    for v, budget in {"epochs_30": (30, 2), "epochs_120": (120, 8)}.items():
+    for v, budget in {"epochs_13": (13, 1), "epochs_30": (30, 2), "epochs_120": (120, 8)}.items():
         assert (e.params(f"train:{v}")["train"]["epochs"], e.params(f"train:{v}")["train"]["warmup_epochs"]) == budget
     # the gathering stage: one instance, after every variant's evaluate
     assert e.order[-1] == "variants" and "variants:grid_1" not in e.order
