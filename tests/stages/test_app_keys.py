@@ -95,3 +95,17 @@ def test_default_and_smoke_have_benchmark_chains_but_no_variant_instances(app):
         assert e.instance("report").deps.count("evaluate") == 1 and len(
             [d for d in e.instance("report").deps if d.startswith("evaluate")]) == 1 + len(m.variants)
 
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "manifests").glob("*.toml") if p.stem != "costs"))
+def test_sliding_cube_teacher_keeps_fresh_chunks_where_collect_demands_success(app, name):
+    # The sliding cube's teacher succeeds in 9 of 16 disturbed rollouts executing all 16 actions of a chunk
+    # (measured), so a chain that collects it and requires >= 50 % teacher success must execute <= 8.
+    e = Engine(app, app.load_manifest(name))
+    for s in e.order:
+        if s.split(":")[0] != "collect":
+            continue
+        p = e.params(s)
+        if "lift_moving" in p["benchmark.tasks"] and p["collect"]["policy"] == "teacher" \
+                and p["collect"]["min_success_rate"] >= 0.5:
+            assert (p["benchmark.exec_horizon"] or {}).get("lift_moving", p["benchmark.chunk_length"]) <= 8, s
