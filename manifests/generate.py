@@ -29,7 +29,7 @@ PAPER_SCALE = {
     "experiment": {"name": "paper_scale", "description": "paper-scale protocol on the embedded suite"},
     "initial_states": {"eval_count": 50},                                      # App. B: 50 per task
     "collect": {"attempts": 100},                                              # GR00T: 100-rollout budget
-    "train": {"epochs": 120, "warmup_epochs": 8},                              # App. B recipe
+    "train": {"epochs": 120, "warmup_epochs": 8, "micro_batch": 96},           # App. B recipe, one pass per batch
     "evaluate": {"risk_aware": True, "recordings_per_condition": 2,              # latency: manifests/latency.toml
                  "fractions": [f"{i / 10:.1f}" for i in range(2, 11)],         # §4.1: 0.2-1.0 in 0.1 steps
                  "longer_chunks": [24, 32]},
