@@ -109,7 +109,9 @@ class FastStep:
         rotation = _cross(axis, DOWN)
         sin_tilt = _norm(rotation)
         if sin_tilt > 1e-9:
-            rotation *= math.atan2(sin_tilt, axis @ DOWN) / sin_tilt
+            # np.arctan2, not math.atan2: numpy's own loop (SIMD on AVX-512 CPUs) rounds differently from
+            # libm in the last bit, and the shipped solver calls numpy's
+            rotation *= np.arctan2(sin_tilt, axis @ DOWN) / sin_tilt
         tangent = np.ascontiguousarray(axes[:, self.tangents[axis_index]]).T   # laid out as np.delete returns it
         weight = DEFAULT_ORIENTATION_WEIGHT    # the shipped apply_action leaves it at its default
         error = np.concatenate([error, weight * (tangent @ rotation)])
