@@ -24,7 +24,8 @@ def run(ctx):
     horizon = tp["horizon"] or bench["chunk_length"]   # predicted = history length (paper App. LIBERO-Safety: 5)
     job = {"feature_dir": str(feats.path), "rows": rows, "tasks": tasks, "horizon": horizon,
            "stride": bench["stride"], "grid": enc["grid"], "model": dict(tp["model"]), **{k: tp[k] for k in
-           ("epochs", "warmup_epochs", "batch_size", "micro_batch", "lr", "weight_decay", "seed", "threads")}}
+           ("epochs", "warmup_epochs", "batch_size", "micro_batch", "cpu_bf16", "lr", "weight_decay", "seed",
+            "threads")}}
     # the episodes and their tasks from the features table (the examples themselves stay in the workers)
     episode_tasks = {r["init_id"]: tasks.index(r["task"]) for r in rows}
     parts = member_partitions(episode_tasks, tp["split_seed"], list(range(tp["members"])))

@@ -21,6 +21,9 @@ class Train(Section):
     # None: each batch's forward and backward in one pass (paper App. B); N: gradients accumulated over
     # passes of at most N samples, the same loss up to float rounding with 1/(batch/N) of the activations
     micro_batch: int | None = Field(None, ge=1)
+    # bf16 autocast in training on the CPU as the paper's on GPU (App. B): faster only where the CPU has
+    # native bf16 (AVX-512 BF16 or AMX); the numbers then depend on the CPU's bf16 kernels
+    cpu_bf16: bool = False
     lr: float = Field(6e-4, gt=0)
     weight_decay: float = Field(0.05, ge=0)
     seed: int = 0

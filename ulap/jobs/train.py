@@ -58,7 +58,7 @@ def train_job(job: dict) -> dict:
     part = Partition.from_dict(job["partition"])
     tc = TrainConfig(epochs=job["epochs"], warmup_epochs=job["warmup_epochs"], batch_size=job["batch_size"],
                      lr=job["lr"], weight_decay=job["weight_decay"], seed=job["seed"], threads=job["threads"],
-                     micro_batch=job.get("micro_batch"))
+                     micro_batch=job.get("micro_batch"), cpu_bf16=bool(job.get("cpu_bf16", False)))
 
     def progress(row):
         print(f"[train: member {job['member']}] epoch {row['epoch']}/{row['epochs']} loss {row['train_loss']:.4f} "

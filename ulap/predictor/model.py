@@ -115,7 +115,8 @@ def _dropped(x: torch.Tensor, index: np.ndarray, scale: float) -> torch.Tensor:
     time of torch.where here (a vectorized multiply, then a scatter of zeros over the dropped ~15 %)."""
     out = torch.empty(x.shape, dtype=x.dtype)
     torch.mul(x, scale, out=out)
-    out.numpy().reshape(-1)[index] = 0
+    # numpy has no bfloat16: its bits as int16, where 0 is +0.0 as well
+    (out.view(torch.int16) if out.dtype == torch.bfloat16 else out).numpy().reshape(-1)[index] = 0
     return out
 
 

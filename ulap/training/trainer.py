@@ -42,6 +42,8 @@ class TrainConfig:
     eval_batch: int = 256
     micro_batch: int | None = None       # None: each batch in one pass; else gradients accumulated over
                                          # passes of at most this many samples (the same loss, less memory)
+    cpu_bf16: bool = False               # bf16 autocast on the CPU as on CUDA: faster only where the CPU has
+                                         # native bf16 (AVX-512 BF16, AMX), far slower without
 
     def resolved_warmup(self) -> float:
         return self.epochs * 8 / 120 if self.warmup_epochs is None else float(self.warmup_epochs)
@@ -128,7 +130,7 @@ def _batch_backward(model: ULAP, feats: torch.Tensor, train: dict, sl: np.ndarra
     (the dropout masks are drawn per slice, so the numbers differ from one pass)."""
 
     def forward(part):
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+        with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=use_bf16):
             pred, _ = model(feats[part], train["proprio"][sl[part]].to(device), train["history"][sl[part]].to(device),
                             train["task"][sl[part]].to(device))
         return pred.float()
@@ -167,11 +169,13 @@ def _train_epoch(model: ULAP, opt, examples: Examples, train_rows: np.ndarray, t
 
 
 def _recorded(tc: TrainConfig, device: str) -> dict:
-    """The member's train_config: every field and the device used; micro_batch only when set, so a
-    member trained in one pass per batch keeps the bytes it had before the option existed."""
+    """The member's train_config: every field and the device used; micro_batch and cpu_bf16 only when
+    set, so a member trained without them keeps the bytes it had before the options existed."""
     out = {**asdict(tc), "device": device}
     if out["micro_batch"] is None:
         del out["micro_batch"]
+    if not out["cpu_bf16"]:
+        del out["cpu_bf16"]
     return out
 
 
@@ -192,7 +196,7 @@ def train_member(examples: Examples, partition: Partition, model_config: ULAPCon
         device = resolve_device(tc.device)
     except DeviceError as exc:
         raise TrainingError(str(exc)) from None
-    use_bf16 = device.startswith("cuda")                   # bf16 autocast only on CUDA (App. B)
+    use_bf16 = device.startswith("cuda") or tc.cpu_bf16  # bf16 autocast as the paper (App. B); CPU: opt-in
     steps_per_epoch = math.ceil(len(train_rows) / tc.batch_size)
     total_steps = steps_per_epoch * tc.epochs
     warmup_steps = max(1, round(tc.resolved_warmup() * steps_per_epoch))

@@ -247,3 +247,39 @@ def test_micro_batch_is_recorded_only_when_set(data):
     assert np.isfinite(sliced.curves[0]["val_macro_rmse"])
     with pytest.raises(TrainingError, match="micro_batch must be >= 1"):
         train_member(ex, part, CFG, TrainConfig(epochs=1, micro_batch=0))
+
+
+def test_cpu_bf16_autocasts_the_training_passes_and_is_recorded_only_when_set(data):
+    """train.cpu_bf16: the forward passes run under bf16 autocast on the CPU (the model's linear layers
+    see bfloat16), dropout included; a member records the option only when it is set."""
+    from ulap.training.trainer import _batch_backward
+
+    ex, part = data
+    rows = ex.rows(part.train)[:10]
+    train = _standardize(ex, rows, compute_stats(ex, part.train))
+    feats = torch.from_numpy(ex.features[rows]).float()
+    model = ULAP(ULAPConfig(horizon=H, action_dim=7, proprio_dim=8, num_views=2, grid=1, num_tasks=2, dropout=0.15))
+    model.set_dropout_rng(np.random.Generator(np.random.PCG64([0, 1])))
+    seen = []
+    hooks = [m.register_forward_hook(lambda m, i, o: seen.append(o.dtype)) for m in model.modules()
+             if isinstance(m, torch.nn.Linear)]
+    loss = _batch_backward(model, feats, train, np.arange(len(rows)), TrainConfig(cpu_bf16=True), "cpu", True)
+    for h in hooks:
+        h.remove()
+    assert seen and set(seen) == {torch.bfloat16} and torch.isfinite(loss)
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in model.parameters() if p.requires_grad)
+    plain = train_member(ex, part, CFG, TrainConfig(epochs=1, batch_size=32, seed=3, threads=1))
+    bf16 = train_member(ex, part, CFG, TrainConfig(epochs=1, batch_size=32, seed=3, threads=1, cpu_bf16=True))
+    assert "cpu_bf16" not in plain.train_config and bf16.train_config["cpu_bf16"] is True
+    assert np.isfinite(bf16.curves[0]["val_macro_rmse"])
+    assert bf16.curves[0]["train_loss"] != plain.curves[0]["train_loss"]
+
+
+def test_dropout_in_bfloat16_zeroes_the_same_positions():
+    from ulap.predictor.model import _dropped
+
+    x = torch.randn(4, 6, 5).to(torch.bfloat16)
+    index = np.array([0, 7, 33, 119], dtype=np.int32)
+    want = (x * 2.0).reshape(-1)
+    want[torch.from_numpy(index).long()] = 0
+    assert torch.equal(_dropped(x, index, 2.0).reshape(-1), want)
