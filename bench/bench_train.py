@@ -10,7 +10,8 @@ features, H = 16, 7-D actions, 8-D proprio) at one torch thread, as each member 
   same numbers) and the same step without dropout (what the seeded dropout masks cost now);
 - the model's FLOPs per sample (counted from its matrix products) and the fraction of the float32
   GEMM rate measured here on the model's own shapes (the CPU's practical peak);
-- bf16 GEMM beside float32 on the same shapes: why bf16 autocast is slower on this CPU;
+- bf16 GEMM beside float32 on the same shapes, and the step under bf16 autocast (`train.cpu_bf16`):
+  faster only on a CPU with native bf16 (AVX-512 BF16, AMX), far slower without;
 - the time the step spends inside its GEMMs, measured in the step (profiler), against the step time
   that 2x the previous implementation's rate allows: above 1, the GEMMs alone take longer than that.
 
@@ -91,14 +92,14 @@ class _Steps:
     """One variant's model, optimizer and batch, trained a block of steps at a time; the seconds of each
     step's forward, backward and optimizer parts are collected across blocks."""
 
-    def __init__(self, c: ULAPConfig, previous: bool = False):
+    def __init__(self, c: ULAPConfig, previous: bool = False, bf16: bool = False):
         torch.manual_seed(0)
         self.model = ULAP(c)
         self.model.set_dropout_rng(np.random.Generator(np.random.PCG64([0, 1])))
         self.model.train()
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=6e-4, weight_decay=0.05)
         self.data = batch()
-        self.previous, self.parts, self.steps, self.loss = previous, [], 0, float("nan")
+        self.previous, self.bf16, self.parts, self.steps, self.loss = previous, bf16, [], 0, float("nan")
 
     def block(self, steps: int) -> None:
         """One warm-up step (a block's first step pays for the heap it enters), then `steps` timed."""
@@ -109,8 +110,9 @@ class _Steps:
     def step(self, timed: bool) -> None:
         feats, prop, hist, task, target, mask = self.data
         t0 = time.perf_counter()
-        pred, _ = self.model(feats, prop, hist, task)
-        loss = masked_smooth_l1(pred, target, mask, 1.0)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):   # train.cpu_bf16
+            pred, _ = self.model(feats, prop, hist, task)
+        loss = masked_smooth_l1(pred.float(), target, mask, 1.0)
         t1 = time.perf_counter()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -129,11 +131,11 @@ class _Steps:
                 "optimizer_ms": round(optim * 1e3, 1)}
 
 
-def interleaved(variants: dict[str, tuple[ULAPConfig, bool]], rounds: int, steps: int, between=None) -> dict:
+def interleaved(variants: dict[str, tuple], rounds: int, steps: int, between=None) -> dict:
     """The variants' steps in alternating blocks (`rounds` blocks of `steps` each), so that a machine
     whose speed drifts during the run slows them alike; per-step medians over all blocks. `between`
     runs after each round (the GEMM rates are measured there)."""
-    runners = {name: _Steps(c, previous) for name, (c, previous) in variants.items()}
+    runners = {name: _Steps(*v) for name, v in variants.items()}
     for r in range(rounds):
         for name, runner in runners.items():
             runner.block(steps)
@@ -205,8 +207,9 @@ def main(argv=None) -> int:
 
     # the previous implementation first in each round: glibc's thresholds as a fresh worker has them
     steps = interleaved({"previous": (config(), True), "current": (config(), False),
-                         "without_dropout": (config(dropout=0.0), False)}, args.rounds, args.steps, measure_gemms)
-    previous, train, no_dropout = steps["previous"], steps["current"], steps["without_dropout"]
+                         "without_dropout": (config(dropout=0.0), False), "cpu_bf16": (config(), False, True)},
+                        args.rounds, args.steps, measure_gemms)
+    previous, train, no_dropout, bf16_step = (steps[k] for k in ("previous", "current", "without_dropout", "cpu_bf16"))
     fp32 = {name: round(float(np.median(r)), 1) for name, r in rates.items()}
     bf16 = {name: round(gemm_rate(*s, dtype=torch.bfloat16, reps=2), 1) for name, s in shapes.items()}
     peak = max(fp32.values())
@@ -225,6 +228,8 @@ def main(argv=None) -> int:
         "speedup_over_previous": round(train["samples_per_s"] / previous["samples_per_s"], 2),
         "same_loss_as_previous": train["last_loss"] == previous["last_loss"],   # same masks, same numbers
         "train_step_without_dropout": no_dropout,
+        "train_step_cpu_bf16": bf16_step,
+        "cpu_bf16_speedup_over_previous": round(bf16_step["samples_per_s"] / previous["samples_per_s"], 2),
         "achieved_gflops": round(achieved, 1), "fraction_of_gemm_peak": round(achieved / peak, 3),
         "gemm_bound_samples_per_s": round(peak * 1e9 / step_flops, 1),
         "dropout_share_of_step": round(1 - no_dropout["step_ms"] / train["step_ms"], 3),

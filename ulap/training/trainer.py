@@ -3,7 +3,8 @@
 Smooth-L1 (beta 1) on training-set-standardized actions; AdamW (lr 6e-4, weight decay 0.05 on all
 parameters); batch 96; linear warmup then cosine decay per step (8 warmup epochs of 120 in the paper,
 proportional here); device "auto" trains on CUDA when available (bf16 autocast, as the paper) and
-otherwise on the CPU in FP32 (bf16 autocast measured ~9x slower on a CPU without native bf16); the device used is recorded in the
+otherwise on the CPU in FP32, or under bf16 autocast with cpu_bf16 (faster only on a CPU with native
+bf16: measured 2.3x the FP32 step on AVX-512 BF16, ~9x slower on AVX2 alone); the device used is recorded in the
 member's train_config ("cpu" on a CPU-only machine, so those checkpoints keep their bytes);
 checkpoint selection by validation macro-task standardized RMSE, without refitting.
 """
