@@ -96,7 +96,6 @@ def test_default_and_smoke_have_benchmark_chains_but_no_variant_instances(app):
             [d for d in e.instance("report").deps if d.startswith("evaluate")]) == 1 + len(m.variants)
 
 
-
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "manifests").glob("*.toml") if p.stem != "costs"))
 def test_sliding_cube_teacher_keeps_fresh_chunks_where_collect_demands_success(app, name):
     # The sliding cube's teacher succeeds in 9 of 16 disturbed rollouts executing all 16 actions of a chunk

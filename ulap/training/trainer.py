@@ -173,10 +173,9 @@ def _recorded(tc: TrainConfig, device: str) -> dict:
     """The member's train_config: every field and the device used; micro_batch and cpu_bf16 only when
     set, so a member trained without them keeps the bytes it had before the options existed."""
     out = {**asdict(tc), "device": device}
-    if out["micro_batch"] is None:
-        del out["micro_batch"]
-    if not out["cpu_bf16"]:
-        del out["cpu_bf16"]
+    for name, unset in (("micro_batch", None), ("cpu_bf16", False)):
+        if out[name] == unset:
+            del out[name]
     return out
 
 
