@@ -74,8 +74,8 @@ def run(ctx):
 
 def _measure(ctx, info: TrainInfo) -> dict:
     """This machine's VLA and local-path latencies (ULAP single and ensemble, ACT's where the chain
-    trained it) on the first eval state, as one executor job (in a worker, which goes with what it
-    loaded; README "Memory")."""
+    trained it) on the first eval state, as one executor job in a fresh worker, which goes with what it
+    loaded (README "Memory")."""
     p, bench, ev, enc = ctx.params["costs"], ctx.params["benchmark"], ctx.params["evaluate"], ctx.params["encode"]
     init = json.loads(ctx.input("audit").file("eval_states.json").read_text())[0]
     members = sorted({1, info.members})   # the single predictor and the K-member ensemble
@@ -90,7 +90,8 @@ def _measure(ctx, info: TrainInfo) -> dict:
                         "members": members, "backend": ev["backend"], "threads": ev["threads"],
                         "task_index": info.task_index(init["task"]),
                         "timing": {"warmup": p["warmup_calls"], "blocks": p["blocks"],
-                                   "calls_per_block": p["calls_per_block"]}}], desc="latencies")
+                                   "calls_per_block": p["calls_per_block"]}}], desc="latencies",
+                        fresh=True)   # nothing an earlier map left in a worker sits under the simulator
     return measured
 
 

@@ -5,11 +5,18 @@ graph per item would dominate. Every cache of the jobs goes through `cached`, wh
 `LIMITS[kind]` resources of a kind (least recently used goes first) and closes what it drops.
 `release()` drops everything: the executor calls it in a worker when the items of a new stage reach
 it, so a worker holds one stage's resources at a time; `clear()` does the same for tests.
+
+Building a resource frees much of what it allocated (a robosuite scene's XML and compiler scratch,
+largely in glibc's per-thread arenas: ~100-300 MB per scene, measured), and those pages stay resident
+under what the item allocates next. `cached` gives them back (`release_free`) as soon as the build
+returns, so they do not add to the worker's peak; the executor's trim after the item comes too late.
 """
 from __future__ import annotations
 
 from collections import OrderedDict
 from typing import Any, Callable, Hashable
+
+from ulap.training.heap import release_free
 
 # At most this many of a kind per process. A simulator with its render context holds 250-450 MB
 # (robosuite, measured), so a worker keeps one: stages hand out a task's items one after another
@@ -41,6 +48,7 @@ def cached(kind: str, key: Hashable, build: Callable[[], Any]) -> Any:
     for old in same[: max(0, len(same) - LIMITS.get(kind, DEFAULT_LIMIT) + 1)]:
         _close(_CACHE.pop(old))
     _CACHE[full] = resource = build()
+    release_free()   # the build's freed scratch (module docstring)
     return resource
 
 

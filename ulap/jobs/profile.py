@@ -14,6 +14,7 @@ from ulap.jobs.policies import build_policy
 from ulap.jobs.encode import encoder_for
 from ulap.jobs.evaluate import local_predictor
 from ulap.sim.initial_states import env_from_record
+from ulap.training.heap import release_free
 
 
 def _act_controller(item: dict, env, policy) -> ACTController:
@@ -28,6 +29,7 @@ def _act_controller(item: dict, env, policy) -> ACTController:
 def measure(item: dict) -> dict:
     rec = item["init"]
     env, obs = env_from_record(rec, item["camera_size"])
+    release_free()   # the scene build's freed scratch does not stay under what follows (ulap/jobs/cache.py)
     try:
         policy = build_policy(item["policy"], item["chunk_length"], env)
         policy.reset(rec["task"], int(rec["seed"]))

@@ -38,3 +38,14 @@ def test_release_closes_and_drops_everything():
     assert cache.held() == [] and all(r.closed for r in items)
     rebuilt = cache.cached("env", 0, lambda: Resource("again"))
     assert rebuilt.name == "again"
+
+
+def test_a_build_gives_its_freed_scratch_back_at_once_and_a_hit_does_not_trim(monkeypatch):
+    calls = []
+    monkeypatch.setattr(cache, "release_free", lambda: calls.append(len(cache.held())))
+    cache.cached("env", "a", lambda: Resource("a"))
+    assert calls == [1]                       # after the build, with the resource in the cache
+    cache.cached("env", "a", lambda: Resource("again"))
+    assert calls == [1]
+    cache.cached("local_predictor", "b", lambda: Resource("b"))
+    assert calls == [1, 2]
