@@ -9,7 +9,8 @@
    vs calling the server directly, for the VLA-only proxy and for VLA-ULAP at rho 1/2 with an
    untrained 2-member ULAP (timing does not depend on the weights); L decisions reported too, for
    our RemotePolicy and for openpi's own WebsocketClientPolicy, beside the local path alone
-   (LocalPredictor.predict in this process, same backend and threads) measured in the same run.
+   (LocalPredictor.predict in this process, same backend and threads), timed after every proxy call
+   while the proxy waits, and once more alone afterwards (`local_path_alone_ms`).
 
     .venv/bin/python bench/bench_proxy.py [--n 200] [--backend onnx|torch] [--out results.json]
 """
@@ -167,8 +168,11 @@ def make_train_dir(root: Path) -> str:
     return str(root)
 
 
-def through_proxy(url: str, obs: dict, n: int) -> dict:
-    """n decisions of one episode via the proxy; latencies split by the proxy's own schedule."""
+def through_proxy(url: str, obs: dict, n: int, between=None) -> dict:
+    """n decisions of one episode via the proxy; latencies split by the proxy's own schedule.
+    `between()`, if given, runs (timed) after every proxy call, while the proxy waits: the local path
+    alone measured in the same minutes as the proxy's L decisions, so the machine's drift, which moved
+    the two by several ms between runs measured one after the other, falls on both alike."""
     import urllib.request
 
     from ulap.remote.client import RemotePolicy
@@ -178,11 +182,15 @@ def through_proxy(url: str, obs: dict, n: int) -> dict:
     for _ in range(10):
         pol.act(obs)
     pol.reset("lift", 1)   # a new episode: the schedule starts over
-    ms = []
+    ms, between_ms = [], []
     for _ in range(n):
         t0 = time.perf_counter()
         pol.act(obs)
         ms.append((time.perf_counter() - t0) * 1e3)
+        if between is not None:
+            t0 = time.perf_counter()
+            between()
+            between_ms.append((time.perf_counter() - t0) * 1e3)
     with urllib.request.urlopen(url.replace("ws://", "http://") + "/stats", timeout=10) as resp:
         stats = json.loads(resp.read())
     pol.close()
@@ -194,6 +202,8 @@ def through_proxy(url: str, obs: dict, n: int) -> dict:
         if sel:
             out[f"{src}_client_ms"] = pcts(sel)
             out[f"{src}_inside_proxy_ms"] = conn["latency"][src]
+    if between_ms:
+        out["local_path_interleaved_ms"] = pcts(between_ms)
     return out
 
 
@@ -219,8 +229,20 @@ def openpi_through_proxy(url: str, obs: dict, n: int) -> dict:
             for src in ("V", "L") if src in conn["schedule"]}
 
 
+def local_call(train_dir: str, backend: str, obs: dict):
+    """One LocalPredictor.predict as the proxy builds it (2 members, 1 thread), warmed up."""
+    from ulap.jobs.evaluate import local_predictor
+
+    local = local_predictor(train_dir, 2, backend, 1)
+    history = np.zeros((H, 7), np.float32)
+    views = [obs["agentview_image"], obs["eye_in_hand_image"]]
+    for _ in range(10):
+        local.predict(views, obs["state"], history, 0)
+    return lambda: local.predict(views, obs["state"], history, 0)
+
+
 def local_path(train_dir: str, backend: str, obs: dict, n: int) -> dict:
-    """LocalPredictor.predict alone, as the proxy builds it (2 members, 1 thread)."""
+    """LocalPredictor.predict alone, n calls in a row."""
     from ulap.jobs.evaluate import local_predictor
 
     local = local_predictor(train_dir, 2, backend, 1)
@@ -274,16 +296,18 @@ def main(argv=None) -> int:
                 proc, found = start([sys.executable, "-m", "ulap.deploy.proxy", "--upstream", urls["openpi"],
                                      "--port", "0", *extra], r"via (ws://\S+)", 1, "stderr")
                 proxies.append(proc)
-                result["proxy"][name] = through_proxy(found[0], obs, args.n)
+                between = local_call(train_dir, args.backend, obs) if name != "vla_only_proxy" else None
+                result["proxy"][name] = through_proxy(found[0], obs, args.n, between)
                 result["proxy"][name]["openpi_client"] = openpi_through_proxy(found[0], obs, args.n)
                 stop(proc)
-            result["proxy"]["local_path_ms"] = local_path(train_dir, args.backend, obs, args.n)
+            result["proxy"]["local_path_alone_ms"] = local_path(train_dir, args.backend, obs, args.n)
             direct = result["proxy"]["direct_openpi_ms"]["p50_ms"]
             for name in runs:
                 v = result["proxy"][name]["V_client_ms"]["p50_ms"]
                 result["proxy"][name]["V_added_p50_ms"] = round(v - direct, 3)
-            local = result["proxy"]["local_path_ms"]["p50_ms"]
             ulap = result["proxy"]["vla_ulap_proxy_rho0.5"]
+            result["proxy"]["local_path_ms"] = ulap.pop("local_path_interleaved_ms")
+            local = result["proxy"]["local_path_ms"]["p50_ms"]   # interleaved with the proxy's calls
             ulap["L_added_p50_ms"] = {"ours": round(ulap["L_client_ms"]["p50_ms"] - local, 3),
                                       "openpi": round(ulap["openpi_client"]["L_client_ms"]["p50_ms"] - local, 3)}
     finally:

@@ -52,12 +52,12 @@ def bench_physics(task: str, n: int) -> list[dict]:
     import robosuite.macros as macros
 
     from ulap.sim.robosuite_env import PhysicsSettings, SimEnv
-    from ulap.sim.robosuite_tasks import get_task
+    from ulap.sim.robosuite_tasks import task_spec
     rows = []
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.3, 0.3, (n, 7))
     macros.SIMULATION_TIMESTEP = 0.002  # robosuite's own env.step at its default timestep
-    rs = robosuite.make(get_task(task).env_name, robots="Panda", has_renderer=False, has_offscreen_renderer=False,
+    rs = robosuite.make(task_spec(task).env_name, robots="Panda", has_renderer=False, has_offscreen_renderer=False,
                         use_camera_obs=False, control_freq=20, horizon=10**9, ignore_done=True, hard_reset=False)
     rs.reset()
     it = iter(acts)

@@ -1,7 +1,8 @@
 """Each stage module, called directly (not through the engine) on the inputs and parameters recorded in a
 smoke store, writes the same non-volatile bytes and the same counts as the artifact the engine built.
 
-The store is ULAP_SMOKE_REFERENCE (.ci/run builds it) or, without one, the smoke base chain built here.
+The store is ULAP_SMOKE_REFERENCE (.ci/run builds it) or, without one, the smoke base chain and the
+robosuite learned base built here.
 Items run in this process, one after another, so a module whose output depended on the executor, the
 worker count or anything outside its recorded inputs and parameters would fail here."""
 from __future__ import annotations
@@ -33,7 +34,8 @@ def store(tmp_path_factory) -> Path:
         return Path(reference)
     root = tmp_path_factory.mktemp("smoke")
     env = dict(os.environ, ULAP_ARTIFACTS=str(root / "artifacts"), ULAP_REPORTS=str(root / "reports"), MUJOCO_GL="egl")
-    proc = subprocess.run([sys.executable, "-m", "stages.cli", "run", "--manifest", "smoke", "figures", "claims", "plan"],
+    proc = subprocess.run([sys.executable, "-m", "stages.cli", "run", "--manifest", "smoke", "figures", "claims", "plan",
+                           "base:robosuite_learned"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=2400)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return root / "artifacts"

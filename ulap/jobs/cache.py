@@ -13,10 +13,9 @@ returns, so they do not add to the worker's peak; the executor's trim after the 
 """
 from __future__ import annotations
 
+import ctypes
 from collections import OrderedDict
 from typing import Any, Callable, Hashable
-
-from ulap.training.heap import release_free
 
 # At most this many of a kind per process. A simulator with its render context holds 250-450 MB
 # (robosuite, measured), so a worker keeps one: stages hand out a task's items one after another
@@ -27,6 +26,16 @@ LIMITS = {"env": 1, "local_predictor": 2, "frame_encoder": 2, "learned_base": 1,
 DEFAULT_LIMIT = 2
 
 _CACHE: "OrderedDict[tuple[str, Hashable], Any]" = OrderedDict()
+
+
+def release_free() -> None:
+    """Give the allocator's free pages back to the system now (glibc `malloc_trim`, every arena; a no-op
+    elsewhere). Kept here rather than imported from ulap.training.heap, so that the stages which only
+    simulate or encode do not key on the training code."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _close(resource: Any) -> None:

@@ -10,11 +10,11 @@ from ulap.analysis.costs import profile_latency
 from ulap.baselines.act.controller import ACTController, view_featurizer
 from ulap.baselines.act.train import ACTPolicy, load_act
 from ulap.io.observation import IMAGE, STATE, WRIST_IMAGE
+from ulap.jobs.cache import release_free
 from ulap.jobs.policies import build_policy
 from ulap.jobs.encode import encoder_for
 from ulap.jobs.evaluate import local_predictor
 from ulap.sim.initial_states import env_from_record
-from ulap.training.heap import release_free
 
 
 def _act_controller(item: dict, env, policy) -> ACTController:

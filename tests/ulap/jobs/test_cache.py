@@ -49,3 +49,30 @@ def test_a_build_gives_its_freed_scratch_back_at_once_and_a_hit_does_not_trim(mo
     assert calls == [1]
     cache.cached("local_predictor", "b", lambda: Resource("b"))
     assert calls == [1, 2]
+
+
+def test_release_free_returns_freed_heap_pages():
+    """The trim itself, on glibc: pages freed inside the heap (a block kept above them) go back."""
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    if not hasattr(libc, "malloc_trim"):
+        pytest.skip("not glibc")
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+
+    def rss_mb():
+        with open("/proc/self/status") as fh:
+            return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS")) / 1024
+
+    blocks = [libc.malloc(4096) for _ in range(40_000)]   # ~160 MB of small blocks in the heap
+    for b in blocks:
+        ctypes.memset(b, 1, 4096)
+    keep = libc.malloc(64)                                   # above them: the heap's top cannot shrink
+    for b in blocks:
+        libc.free(b)
+    before = rss_mb()
+    cache.release_free()
+    after = rss_mb()
+    libc.free(keep)
+    assert before - after > 80, (before, after)
