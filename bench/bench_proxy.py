@@ -243,17 +243,11 @@ def local_call(train_dir: str, backend: str, obs: dict):
 
 def local_path(train_dir: str, backend: str, obs: dict, n: int) -> dict:
     """LocalPredictor.predict alone, n calls in a row."""
-    from ulap.jobs.evaluate import local_predictor
-
-    local = local_predictor(train_dir, 2, backend, 1)
-    history = np.zeros((H, 7), np.float32)
-    views = [obs["agentview_image"], obs["eye_in_hand_image"]]
-    for _ in range(10):
-        local.predict(views, obs["state"], history, 0)
+    call = local_call(train_dir, backend, obs)
     ms = []
     for _ in range(n):
         t0 = time.perf_counter()
-        local.predict(views, obs["state"], history, 0)
+        call()
         ms.append((time.perf_counter() - t0) * 1e3)
     return pcts(ms)
 
