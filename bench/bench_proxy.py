@@ -9,8 +9,9 @@
    vs calling the server directly, for the VLA-only proxy and for VLA-ULAP at rho 1/2 with an
    untrained 2-member ULAP (timing does not depend on the weights); L decisions reported too, for
    our RemotePolicy and for openpi's own WebsocketClientPolicy, beside the local path alone
-   (LocalPredictor.predict in this process, same backend and threads), timed after every proxy call
-   while the proxy waits, and once more alone afterwards (`local_path_alone_ms`).
+   (LocalPredictor.predict in this process, same backend and threads), timed in blocks alternating
+   with the proxy's calls, once more alone afterwards (`local_path_alone_ms`), and after a pass that
+   evicts its weights from the caches (`local_path_after_eviction_ms`).
 
     .venv/bin/python bench/bench_proxy.py [--n 200] [--backend onnx|torch] [--out results.json]
 """
@@ -168,11 +169,12 @@ def make_train_dir(root: Path) -> str:
     return str(root)
 
 
-def through_proxy(url: str, obs: dict, n: int, between=None) -> dict:
+def through_proxy(url: str, obs: dict, n: int, local=None, block: int = 20) -> dict:
     """n decisions of one episode via the proxy; latencies split by the proxy's own schedule.
-    `between()`, if given, runs (timed) after every proxy call, while the proxy waits: the local path
-    alone measured in the same minutes as the proxy's L decisions, so the machine's drift, which moved
-    the two by several ms between runs measured one after the other, falls on both alike."""
+    `local()`, if given, is the local path alone, timed in blocks alternating with the proxy's: `block`
+    proxy calls, then `block` local calls, and so on. The machine's drift (several ms between runs
+    measured one after the other) falls on both alike, and neither evicts the other's weights from the
+    cache between two of its calls, as alternating single calls did (`local_path_after_eviction_ms`)."""
     import urllib.request
 
     from ulap.remote.client import RemotePolicy
@@ -182,15 +184,14 @@ def through_proxy(url: str, obs: dict, n: int, between=None) -> dict:
     for _ in range(10):
         pol.act(obs)
     pol.reset("lift", 1)   # a new episode: the schedule starts over
-    ms, between_ms = [], []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        pol.act(obs)
-        ms.append((time.perf_counter() - t0) * 1e3)
-        if between is not None:
+    ms, local_ms = [], []
+    for first in range(0, n, block):
+        for _ in range(min(block, n - first)):
             t0 = time.perf_counter()
-            between()
-            between_ms.append((time.perf_counter() - t0) * 1e3)
+            pol.act(obs)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        if local is not None:
+            local_ms += timed(local, min(block, n - first))
     with urllib.request.urlopen(url.replace("ws://", "http://") + "/stats", timeout=10) as resp:
         stats = json.loads(resp.read())
     pol.close()
@@ -202,8 +203,8 @@ def through_proxy(url: str, obs: dict, n: int, between=None) -> dict:
         if sel:
             out[f"{src}_client_ms"] = pcts(sel)
             out[f"{src}_inside_proxy_ms"] = conn["latency"][src]
-    if between_ms:
-        out["local_path_interleaved_ms"] = pcts(between_ms)
+    if local_ms:
+        out["local_path_interleaved_ms"] = pcts(local_ms)
     return out
 
 
@@ -241,15 +242,29 @@ def local_call(train_dir: str, backend: str, obs: dict):
     return lambda: local.predict(views, obs["state"], history, 0)
 
 
-def local_path(train_dir: str, backend: str, obs: dict, n: int) -> dict:
-    """LocalPredictor.predict alone, n calls in a row."""
-    call = local_call(train_dir, backend, obs)
+def timed(call, n: int, before=None) -> list[float]:
+    """Milliseconds of n calls; `before()`, if given, runs untimed ahead of each."""
     ms = []
     for _ in range(n):
+        if before is not None:
+            before()
         t0 = time.perf_counter()
         call()
         ms.append((time.perf_counter() - t0) * 1e3)
-    return pcts(ms)
+    return ms
+
+
+def local_path(train_dir: str, backend: str, obs: dict, n: int) -> dict:
+    """LocalPredictor.predict alone, n calls in a row; and n calls each after a pass over 64 MB, which
+    evicts the predictor's ~30 MB of weights and activations from this CPU's caches, as any other
+    model run on the machine between two local calls does."""
+    call = local_call(train_dir, backend, obs)
+    junk = np.ones(16 << 20, np.float32)
+
+    def evict():
+        junk.__iadd__(1.0)
+
+    return {"warm": pcts(timed(call, n)), "after_eviction": pcts(timed(call, n, evict))}
 
 
 def main(argv=None) -> int:
@@ -290,18 +305,20 @@ def main(argv=None) -> int:
                 proc, found = start([sys.executable, "-m", "ulap.deploy.proxy", "--upstream", urls["openpi"],
                                      "--port", "0", *extra], r"via (ws://\S+)", 1, "stderr")
                 proxies.append(proc)
-                between = local_call(train_dir, args.backend, obs) if name != "vla_only_proxy" else None
-                result["proxy"][name] = through_proxy(found[0], obs, args.n, between)
+                local = local_call(train_dir, args.backend, obs) if name != "vla_only_proxy" else None
+                result["proxy"][name] = through_proxy(found[0], obs, args.n, local)
                 result["proxy"][name]["openpi_client"] = openpi_through_proxy(found[0], obs, args.n)
                 stop(proc)
-            result["proxy"]["local_path_alone_ms"] = local_path(train_dir, args.backend, obs, args.n)
+            alone = local_path(train_dir, args.backend, obs, args.n)
+            result["proxy"]["local_path_alone_ms"] = alone["warm"]
+            result["proxy"]["local_path_after_eviction_ms"] = alone["after_eviction"]
             direct = result["proxy"]["direct_openpi_ms"]["p50_ms"]
             for name in runs:
                 v = result["proxy"][name]["V_client_ms"]["p50_ms"]
                 result["proxy"][name]["V_added_p50_ms"] = round(v - direct, 3)
             ulap = result["proxy"]["vla_ulap_proxy_rho0.5"]
             result["proxy"]["local_path_ms"] = ulap.pop("local_path_interleaved_ms")
-            local = result["proxy"]["local_path_ms"]["p50_ms"]   # interleaved with the proxy's calls
+            local = result["proxy"]["local_path_ms"]["p50_ms"]   # in blocks between the proxy's calls
             ulap["L_added_p50_ms"] = {"ours": round(ulap["L_client_ms"]["p50_ms"] - local, 3),
                                       "openpi": round(ulap["openpi_client"]["L_client_ms"]["p50_ms"] - local, 3)}
     finally:

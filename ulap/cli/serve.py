@@ -14,6 +14,7 @@ import sys
 import threading
 from typing import Callable
 
+from ulap.deploy.allocator import single_arena
 from ulap.policies.registry import make_policy
 from ulap.remote.server import DEFAULT_MAX_REQUEST_BYTES, PolicyServer, one_line
 
@@ -61,7 +62,8 @@ def cli_main(argv: list[str] | None = None, *, make_policy: Callable[..., object
              stop_event: threading.Event | None = None,
              on_ready: Callable[[str], None] | None = None) -> int:
     """Entry point; `make_policy(name, **kw)` replaces the registry (tests), `stop_event` and
-    `on_ready(url)` let a caller on another thread drive it."""
+    `on_ready(url)` let a caller on another thread drive it. Without `stop_event` the process is the
+    CLI's own, and its request threads are served from the main heap (ulap/deploy/allocator.py)."""
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:
@@ -72,6 +74,8 @@ def cli_main(argv: list[str] | None = None, *, make_policy: Callable[..., object
     if args.host not in _LOOPBACK:
         print(f"ulap serve: warning: binding {args.host} exposes the policy without "
               f"authentication", file=sys.stderr)
+    if stop_event is None:   # the process is the CLI's own: its request threads share the main heap
+        single_arena()
     stop = stop_event or threading.Event()
     try:
         factory = resolve_factory(args.policy, kwargs, make_policy)

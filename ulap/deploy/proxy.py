@@ -54,6 +54,7 @@ import numpy as np
 from ulap.control.conditions import Condition
 from ulap.control.controllers import HybridController
 from ulap.control.schedulers import format_fraction, parse_fraction
+from ulap.deploy.allocator import single_arena
 from ulap.io.observation import IMAGE, STATE, WRIST_IMAGE
 from ulap.policies.base import PolicyMetadata, check_chunk
 from ulap.remote.client import InfrastructureError, RemotePolicy, RemotePolicyError
@@ -434,6 +435,8 @@ def cli_main(argv: list[str] | None = None, *, stop_event: threading.Event | Non
     except SystemExit as exc:
         return int(exc.code or 0)
     logging.basicConfig(level=logging.WARNING, format="ulap proxy: %(levelname)s: %(message)s")
+    if stop_event is None:   # the process is the CLI's own: its request threads share the main heap
+        single_arena()
     if args.host not in _LOOPBACK:
         print(f"ulap proxy: warning: binding {args.host} exposes the policy without authentication",
               file=sys.stderr)
