@@ -169,65 +169,65 @@ def make_train_dir(root: Path) -> str:
     return str(root)
 
 
+def timed(call, n: int, before=None) -> list[float]:
+    """Milliseconds of n calls; `before()`, if given, runs untimed ahead of each."""
+    ms = []
+    for _ in range(n):
+        if before is not None:
+            before()
+        t0 = time.perf_counter()
+        call()
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
 def through_proxy(url: str, obs: dict, n: int, local=None, block: int = 20) -> dict:
-    """n decisions of one episode via the proxy; latencies split by the proxy's own schedule.
-    `local()`, if given, is the local path alone, timed in blocks alternating with the proxy's: `block`
-    proxy calls, then `block` local calls, and so on. The machine's drift (several ms between runs
-    measured one after the other) falls on both alike, and neither evicts the other's weights from the
-    cache between two of its calls, as alternating single calls did (`local_path_after_eviction_ms`)."""
-    import urllib.request
-
-    from ulap.remote.client import RemotePolicy
-
-    pol = RemotePolicy(url, expected_chunk_length=H)
-    pol.reset("lift", 0)
-    for _ in range(10):
-        pol.act(obs)
-    pol.reset("lift", 1)   # a new episode: the schedule starts over
-    ms, local_ms = [], []
-    for first in range(0, n, block):
-        for _ in range(min(block, n - first)):
-            t0 = time.perf_counter()
-            pol.act(obs)
-            ms.append((time.perf_counter() - t0) * 1e3)
-        if local is not None:
-            local_ms += timed(local, min(block, n - first))
-    with urllib.request.urlopen(url.replace("ws://", "http://") + "/stats", timeout=10) as resp:
-        stats = json.loads(resp.read())
-    pol.close()
-    conn = [c for c in stats["connections"] if c["open"] and c["episodes"] == 2][0]
-    sched = conn["schedule"]
-    out = {"mode": stats["mode"], "schedule_head": sched[:8]}
-    for src in ("V", "L"):
-        sel = [m for m, s in zip(ms, sched) if s == src]
-        if sel:
-            out[f"{src}_client_ms"] = pcts(sel)
-            out[f"{src}_inside_proxy_ms"] = conn["latency"][src]
-    if local_ms:
-        out["local_path_interleaved_ms"] = pcts(local_ms)
-    return out
-
-
-def openpi_through_proxy(url: str, obs: dict, n: int) -> dict:
-    """The same through openpi's unchanged WebsocketClientPolicy (a new connection: a new episode)."""
+    """n decisions of one episode via the proxy through each client, our RemotePolicy and openpi's own
+    WebsocketClientPolicy (each its own connection and episode), latencies split by the proxy's
+    schedule of that connection. The two clients and `local()` (the local path alone, if given) take
+    turns in blocks of `block` calls, so the machine's drift, which moved the local path alone by
+    several ms between runs measured one after the other, falls on all three alike."""
     import urllib.request
 
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
+    from ulap.remote.client import RemotePolicy
+
+    ours = RemotePolicy(url, expected_chunk_length=H)
+    ours.reset("lift", 0)
+    for _ in range(10):
+        ours.act(obs)
+    ours.reset("lift", 1)   # a new episode: the schedule starts over
     host, port = url.removeprefix("ws://").rsplit(":", 1)
-    client = WebsocketClientPolicy(host=host, port=int(port))
+    theirs = WebsocketClientPolicy(host=host, port=int(port))   # a new connection: a new episode
     frame = wire.to_wire(obs)
-    ms = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        client.infer(frame)
-        ms.append((time.perf_counter() - t0) * 1e3)
+    calls = {"ours": lambda: ours.act(obs), "openpi": lambda: theirs.infer(frame)}
+    ms: dict[str, list[float]] = {name: [] for name in calls}
+    local_ms: list[float] = []
+    for first in range(0, n, block):
+        k = min(block, n - first)
+        for name, call in calls.items():
+            ms[name] += timed(call, k)
+        if local is not None:
+            local_ms += timed(local, k)
     with urllib.request.urlopen(url.replace("ws://", "http://") + "/stats", timeout=10) as resp:
         stats = json.loads(resp.read())
-    conn = [c for c in stats["connections"] if c["open"] and len(c["schedule"]) == n][0]
-    client._ws.close()
-    return {src + "_client_ms": pcts([m for m, s in zip(ms, conn["schedule"]) if s == src])
-            for src in ("V", "L") if src in conn["schedule"]}
+    ours.close()
+    theirs._ws.close()
+    conns = {"ours": [c for c in stats["connections"] if c["open"] and c["episodes"] == 2][0],
+             "openpi": [c for c in stats["connections"] if c["open"] and c["episodes"] == 1
+                        and len(c["schedule"]) == n][0]}
+    out = {"mode": stats["mode"], "schedule_head": conns["ours"]["schedule"][:8], "openpi_client": {}}
+    for name, conn in conns.items():
+        where = out if name == "ours" else out["openpi_client"]
+        for src in ("V", "L"):
+            sel = [m for m, s in zip(ms[name], conn["schedule"]) if s == src]
+            if sel:
+                where[f"{src}_client_ms"] = pcts(sel)
+                where[f"{src}_inside_proxy_ms"] = conn["latency"][src]
+    if local_ms:
+        out["local_path_interleaved_ms"] = pcts(local_ms)
+    return out
 
 
 def local_call(train_dir: str, backend: str, obs: dict):
@@ -242,29 +242,22 @@ def local_call(train_dir: str, backend: str, obs: dict):
     return lambda: local.predict(views, obs["state"], history, 0)
 
 
-def timed(call, n: int, before=None) -> list[float]:
-    """Milliseconds of n calls; `before()`, if given, runs untimed ahead of each."""
-    ms = []
-    for _ in range(n):
-        if before is not None:
-            before()
-        t0 = time.perf_counter()
-        call()
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return ms
-
-
-def local_path(train_dir: str, backend: str, obs: dict, n: int) -> dict:
-    """LocalPredictor.predict alone, n calls in a row; and n calls each after a pass over 64 MB, which
-    evicts the predictor's ~30 MB of weights and activations from this CPU's caches, as any other
-    model run on the machine between two local calls does."""
+def local_path(train_dir: str, backend: str, obs: dict, n: int, block: int = 20) -> dict:
+    """LocalPredictor.predict alone, and each call after a pass over 64 MB, which evicts the predictor's
+    ~30 MB of weights and activations from this CPU's caches, as another model run between two local
+    calls would: n calls of each, in alternating blocks."""
     call = local_call(train_dir, backend, obs)
     junk = np.ones(16 << 20, np.float32)
 
     def evict():
         junk.__iadd__(1.0)
 
-    return {"warm": pcts(timed(call, n)), "after_eviction": pcts(timed(call, n, evict))}
+    warm, evicted = [], []
+    for first in range(0, n, block):
+        k = min(block, n - first)
+        warm += timed(call, k)
+        evicted += timed(call, k, evict)
+    return {"warm": pcts(warm), "after_eviction": pcts(evicted)}
 
 
 def main(argv=None) -> int:
@@ -307,7 +300,6 @@ def main(argv=None) -> int:
                 proxies.append(proc)
                 local = local_call(train_dir, args.backend, obs) if name != "vla_only_proxy" else None
                 result["proxy"][name] = through_proxy(found[0], obs, args.n, local)
-                result["proxy"][name]["openpi_client"] = openpi_through_proxy(found[0], obs, args.n)
                 stop(proc)
             alone = local_path(train_dir, args.backend, obs, args.n)
             result["proxy"]["local_path_alone_ms"] = alone["warm"]
