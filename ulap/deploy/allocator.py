@@ -1,12 +1,13 @@
 """The heap of a serving process: every thread served from glibc's main arena.
 
 A policy server (`ulap serve`, `ulap proxy`) runs each request in a pool thread, and glibc gives each
-such thread an arena of its own. A thread's arena lives in heaps of at most 64 MiB that glibc unmaps
-as soon as they are wholly free, so the local path's per-call buffers (ONNX Runtime without its CPU
-arena, the views as float32) were mapped and faulted in afresh at every call from a pool thread:
-~1,700 minor page faults per call against none from the main thread, measured on the same
-predictor. The main arena keeps them between calls. The threads take turns at the GIL and run one
-request each, so sharing one arena costs them little.
+such thread an arena of its own. A thread's arena lives in heaps of at most 64 MiB that glibc shrinks
+or unmaps as soon as their top is free, so the local path's per-call buffers (ONNX Runtime without its
+CPU arena, the views as float32) were faulted in afresh at every call from a pool thread. Measured on
+one 2-member predictor, two processes side by side: 670-1,700 minor page faults and 1.4-3.4 ms of
+system time per call from a pool thread's own arena, none (0.01 ms) from the main arena, which keeps
+them between calls. The threads take turns at the GIL and run one request each, so sharing one arena
+costs them little.
 """
 from __future__ import annotations
 
