@@ -32,8 +32,9 @@ def run(ctx):
     # member 0 also fits the App. D embedding-risk bank (its training embeddings per task, CDF calibrated
     # on validation), in its worker
     jobs = [dict(job, member=k, partition=p.to_dict(), seed=tp["seed"] + k, risk_bank=k == 0) for k, p in enumerate(parts)]
-    # fresh workers: a member's training peak (its batch's activations) does not sit on what encoding left
-    results = ctx.map(train_job, jobs, desc="members", fresh=True)
+    # fresh workers: a member's training peak (its batch's activations) does not sit on what encoding left;
+    # retired after: what training leaves in a worker (~70 MB) does not sit under the evaluation's
+    results = ctx.map(train_job, jobs, desc="members", fresh=True, retire=True)
     curves = []
     for k, res in enumerate(results):
         m = res["member"]
