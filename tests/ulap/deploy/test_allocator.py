@@ -84,7 +84,7 @@ def test_the_local_path_from_a_pool_thread_faults_in_no_pages(train_dir):
     pytest.importorskip("onnxruntime")
     single = json.loads(run(FAULTS, train_dir, "single"))
     default = json.loads(run(FAULTS, train_dir, "default"))
-    # measured here: ~1,700 minor faults per call in the thread's own arena (its freed heaps unmapped),
+    # measured here: 670-1,700 minor faults per call in the thread's own arena (shrunk or unmapped when free),
     # none in the main arena once warm
     assert single <= 20, (single, default)
 
