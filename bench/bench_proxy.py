@@ -53,6 +53,18 @@ def pcts(ms) -> dict:
             "mean_ms": round(float(a.mean()), 3)}
 
 
+def timed(call, n: int, before=None) -> list[float]:
+    """Milliseconds of n calls; `before()`, if given, runs untimed ahead of each."""
+    ms = []
+    for _ in range(n):
+        if before is not None:
+            before()
+        t0 = time.perf_counter()
+        call()
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
 # ---- 1. serialization -----------------------------------------------------------------------------
 def bench_serialization(obs: dict, n: int) -> dict:
     chunk = np.zeros((H, 7), np.float32)
@@ -142,11 +154,7 @@ def round_trip(policy, obs: dict, n: int) -> dict:
     policy.reset("lift", 0)
     for _ in range(20):
         policy.act(obs)
-    ms = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        policy.act(obs)
-        ms.append((time.perf_counter() - t0) * 1e3)
+    ms = timed(lambda: policy.act(obs), n)
     policy.close()
     return pcts(ms)
 
@@ -167,18 +175,6 @@ def make_train_dir(root: Path) -> str:
     (root / "train.json").write_text(json.dumps({"tasks": ["lift"], "members": 2, "encoder": "efficientnet-lite0",
                                                  "grid": 7}))
     return str(root)
-
-
-def timed(call, n: int, before=None) -> list[float]:
-    """Milliseconds of n calls; `before()`, if given, runs untimed ahead of each."""
-    ms = []
-    for _ in range(n):
-        if before is not None:
-            before()
-        t0 = time.perf_counter()
-        call()
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return ms
 
 
 def through_proxy(url: str, obs: dict, n: int, local=None, block: int = 20) -> dict:
