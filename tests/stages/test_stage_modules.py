@@ -25,6 +25,17 @@ ROOT = Path(__file__).resolve().parents[2]
 # closed-loop ones (collect, evaluate), which the determinism tests rebuild end to end
 STAGES = ["base", "audit", "encode", "train", "act", "replay", "plan", "costs", "figures", "claims"]
 CASES = [(s, "") for s in STAGES] + [("base", "robosuite_learned")]   # (stage, chain): a learned base too
+# where each stage's map calls run, by desc: `fresh` (new workers: nothing an earlier map left sits under
+# them) and `retire` (closed after: what they load sits under nothing after them). Worker memory depends
+# on these, and no output bytes do, so only this check would notice one dropped.
+PLACEMENT = {
+    "train": {"members": {"fresh", "retire"}},
+    "figures": {"figures": {"retire"}},
+    "plan": {"fleet plan": {"retire"}},
+    "costs": {"latencies": {"fresh"}},
+    "act": {"ACT training": {"fresh"}},
+    "base:robosuite_learned": {"demonstration features": {"fresh"}, "base training": {"fresh"}},
+}
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +98,15 @@ def reproduce(stage: str, chain: str, store: Path, out: Path) -> None:
     meta = _meta(store, stage, json.loads(latest.read_text())["key"])
     inputs = {label: _input(store, label, key) for label, key in meta["input_keys"].items()}
     out.mkdir()
+    placed: dict[str, set] = {}
+
+    def mapper(fn, items, desc, **kw):
+        placed.setdefault(desc.removeprefix(f"{stage}: "), set()).update(k for k, v in kw.items() if v)
+        return [fn(i) for i in items]
+
     ctx = Context(stage=stage, out=out, params=params_view(meta["parts"]["params"], stage),
                   manifest=ManifestGuard(_Named(meta["manifest"]), stage, spec.reads_manifest_name),
-                  inputs=inputs, mapper=lambda fn, items, desc, **kw: [fn(i) for i in items], key=meta["key"], root=ROOT,
+                  inputs=inputs, mapper=mapper, key=meta["key"], root=ROOT,
                   variant=meta.get("variant", ""), declared=(*spec.outputs, *spec.optional_outputs))
     module, _, function = spec.run.partition(":")
     getattr(importlib.import_module(module), function)(ctx)
@@ -104,3 +121,5 @@ def reproduce(stage: str, chain: str, store: Path, out: Path) -> None:
     assert not differ, f"{stage}: bytes differ: {differ[:5]}"
     if stage != "costs":   # costs' counts include this machine's latencies (its volatile measurement)
         assert ctx.counts == meta["counts"]
+    want_placed = PLACEMENT.get(f"{stage}:{chain}" if chain else stage, {})
+    assert {d: k for d, k in placed.items() if k} == want_placed, f"{stage}: map placement {placed}"
