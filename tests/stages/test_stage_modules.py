@@ -4,7 +4,8 @@ smoke store, writes the same non-volatile bytes and the same counts as the artif
 The store is ULAP_SMOKE_REFERENCE (.ci/run builds it) or, without one, the smoke base chain and the
 robosuite learned base built here.
 Items run in this process, one after another, so a module whose output depended on the executor, the
-worker count or anything outside its recorded inputs and parameters would fail here."""
+worker count or anything outside its recorded inputs and parameters would fail here. Each map call's
+placement (fresh or retired workers, `PLACEMENT`) is checked too."""
 from __future__ import annotations
 
 import hashlib
